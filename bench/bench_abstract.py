@@ -53,9 +53,9 @@ IO_MODES = {"auto": None, "buffered": False, "direct": True}
 
 def _one(fmt: str, spec: str, out: str, workers: int, chunk: int, io: str = "auto") -> None:
     """Child mode: build one format, print a JSON line."""
-    from cfabs.abstract import plan_abstraction, write_abstraction
     from cfabs.lift import lift
     from cfabs.spec import load_spec
+    from cfabs.store import plan_abstraction, write_abstraction
 
     t0 = time.perf_counter()
     if fmt == "kernel":
@@ -96,7 +96,7 @@ def main() -> None:
     ap.add_argument("--one", help=argparse.SUPPRESS)
     ap.add_argument("--out", help=argparse.SUPPRESS)
     a = ap.parse_args()
-    from cfabs.abstract import parse_size
+    from cfabs.cli.parse import parse_size
 
     chunk = parse_size(a.chunk_memory)
     if a.one:

@@ -49,7 +49,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import cfabs
-    from cfabs.abstract import write_abstraction
+    from cfabs.store import write_abstraction
     from cfabs.synthesize import plot_policies, synthesize
 
     work = Path(tempfile.mkdtemp(prefix="bench-synth-", dir=args.out_dir))

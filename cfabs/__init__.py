@@ -10,15 +10,27 @@ Stochastic Systems: A Relaxed Dissipativity Approach* (NAHS 2020).
 'pass'
 """
 
-from .abstract import SubsystemMDP, build_abstraction, load_abstraction
 from .bound import BoundReport, bound
 from .certify import CertifyResult, apply_certificates, certify
 from .check import CheckReport, check
-from .errors import CertificateError, CfabsError, LiftingError, SolverError, SpecError, SpecIssue
+from .controller import Controller
+from .errors import (
+    AbstractionError,
+    CertificateError,
+    CfabsError,
+    DataError,
+    InputError,
+    LiftingError,
+    SpecError,
+    SpecIssue,
+    SynthesisError,
+    UsageError,
+)
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .simulate import simulate
 from .spec import Spec, load_spec, parse_spec
-from .synthesize import Controller, synthesize
+from .store import SubsystemMDP, build_abstraction, load_abstraction
+from .synthesize import synthesize
 
 __version__ = "0.1.0"
 
@@ -32,7 +44,11 @@ __all__ = [
     "Controller",
     "LiftedNetwork",
     "LiftingError",
-    "SolverError",
+    "SynthesisError",
+    "UsageError",
+    "DataError",
+    "InputError",
+    "AbstractionError",
     "Spec",
     "SpecError",
     "SpecIssue",

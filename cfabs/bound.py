@@ -37,8 +37,11 @@ from .dp import worst_case_exit
 from .errors import CertificateError, SpecError
 from .grid import BoxGrid, ExactGridError, Quantization, exact_internal_grid
 from .lift import AuxSubsystem
-from .lmi import DEFAULT_TOL
+from .lmi import DEFAULT_TOL, network_lmi_matrix, xcmp_blocks
 from .spec import Certificate, Spec
+from .store.fit import open_mdps
+from .store.identity import sharing_error, subsystem_key
+from .store.read import build_abstraction
 
 #: MDPs up to this many entries are built in memory when no ``mdps`` directory is given.
 ON_THE_FLY_LIMIT = 20_000_000
@@ -75,7 +78,6 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
     CertificateError
         When absorbing a violation pushes some κ̂_i' to 1 or beyond.
     """
-    from .lmi import network_lmi_matrix
 
     out = []
     changed = False
@@ -131,7 +133,6 @@ def network_constants(report: CheckReport) -> NetworkConstants:
 
 
 def _psi_beta(report: CheckReport, certs: list[Certificate], beta: np.ndarray, mu_bar: float) -> float:
-    from .lmi import xcmp_blocks
 
     X11, X12, _ = xcmp_blocks(certs, report.mu)
     C = report.lifted.G_aux.T @ X11 + X12.T
@@ -290,8 +291,7 @@ def require_certified(report: CheckReport) -> None:
 
 
 def _mdp_key(a: AuxSubsystem) -> bytes:
-    # the rounded key of cfabs.abstract (one definition), plus the slope range (certify's classes depend on it)
-    from .abstract import subsystem_key
+    # the rounded key of cfabs.store (one definition), plus the slope range (certify's classes depend on it)
     return subsystem_key(a).encode() + (str(a.nonlinear.slope).encode() if a.nonlinear is not None else b"")
 
 
@@ -309,8 +309,6 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
     if mdps is None:
         if any(a.mdp_entries() > on_the_fly_limit for a in subs):
             return None
-        from .abstract import build_abstraction, sharing_error
-
         source = "built in memory"
         cache: dict[bytes, tuple[Any, AuxSubsystem]] = {}
         abstractions = {}
@@ -322,30 +320,14 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
             abstractions[a.name], rep_aux = cache[k]
             # a member built from another (equal to 12 digits) subsystem's MDP: bound the difference per entry
             sharing[a.name] = 0.0 if rep_aux is a else float(sharing_error(rep_aux, a))
-    elif isinstance(mdps, Mapping):
-        abstractions, source, sharing = dict(mdps), "given", {}
     else:
-        from .abstract import load_abstraction, subsystem_key
-
-        abstractions, source, sharing = load_abstraction(mdps), f"mdps:{mdps}", {}  # manifest error_bound has it
-        # the manifest's group is the hash of everything an MDP depends on: refuse MDPs of other dynamics
-        built = {e.get("name"): e.get("group") for e in abstractions.manifest.get("subsystems", [])}
-        stale = [a.name for a in subs if a.name in built and built[a.name] != subsystem_key(a)]
-        if stale:
-            raise SpecError(f"the MDPs in {mdps} were built for other dynamics, noise, inputs or grids than this spec "
-                            f"(subsystem(s) {stale[:5]}); rebuild them with `cfabs abstract`", _src(report.spec))
-    missing = [a.name for a in subs if a.name not in abstractions]
-    if missing:
-        raise SpecError(f"the MDPs do not cover subsystem(s) {missing[:5]}; rebuild them with `cfabs abstract`",
-                        _src(report.spec))
+        fitted = open_mdps(mdps, subs, report.spec, report.lifted.M)  # manifest error_bound has the sharing error
+        abstractions, source, sharing = dict(fitted.mdps), fitted.source, {}
     values: dict[int, np.ndarray] = {}
     per: dict[str, float] = {}
     trunc: dict[str, float] = {}
     for a, cell in zip(subs, cells):
         ab = abstractions[a.name]
-        if ab.shape != a.mdp_shape():
-            raise SpecError(f"MDP of {a.name!r} has shape {ab.shape}, the spec implies {a.mdp_shape()}; "
-                            "rebuild it with `cfabs abstract`", _src(report.spec))
         key = id(ab)
         if key not in values:
             step = None if progress is None else (lambda t, name=a.name: progress(name, t, horizon))
@@ -353,8 +335,8 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
         per[a.name] = float(values[key][cell])
         # per step a row of the stored MDP differs from eq:trans_prob by at most its truncation
         # (sparse cutoff) plus (n_x + 1) times the per-entry error bound, in total variation
-        entry_error = float(getattr(ab, "error_bound", 0.0) or 0.0) + sharing.get(a.name, 0.0)
-        trunc[a.name] = float(getattr(ab, "truncation", 0.0) or 0.0) + ab.shape[3] * entry_error
+        entry_error = float(ab.error_bound) + sharing.get(a.name, 0.0)
+        trunc[a.name] = float(ab.truncation) + ab.shape[3] * entry_error
     return ExitMass(per_subsystem=per, truncation=trunc, source=source)
 
 
@@ -433,25 +415,6 @@ def _src(spec: Spec) -> str | None:
 
 # ---------------------------------------------------------------------------
 # Sweeps (the paper's Table 1 and Figure 6)
-
-
-def parse_sweep(text: str) -> tuple[str, np.ndarray]:
-    """``delta=0.002:0.04:7`` (linspace start:stop:num) or ``eps=0.25,0.5,1`` (a list)."""
-    name, sep, values = text.partition("=")
-    name = name.strip().lower()
-    if not sep or name not in ("delta", "eps"):
-        raise SpecError(f"--sweep expects delta=... or eps=..., found {text!r} (e.g. delta=0.002:0.04:7 or eps=0.25,0.5,1)")
-    try:
-        if ":" in values:
-            a, b, n = values.split(":")
-            arr = np.linspace(float(a), float(b), int(n))
-        else:
-            arr = np.array([float(v) for v in values.split(",") if v.strip()])
-    except ValueError:
-        raise SpecError(f"--sweep {name}: cannot read {values!r}; use start:stop:num or a comma list") from None
-    if arr.size == 0 or np.any(~np.isfinite(arr)) or np.any(arr <= 0):
-        raise SpecError(f"--sweep {name}: values must be positive and finite, found {values!r}")
-    return name, arr
 
 
 @dataclass(frozen=True)
@@ -534,47 +497,3 @@ def sweep(spec: Spec, deltas: np.ndarray | None = None, epss: np.ndarray | None 
     return rows
 
 
-def plot_sweep(rows: list[SweepRow], path: str | Path, title: str = "") -> Path:
-    """Draw the bound over (δ, ε) on a log colour scale (the paper's Figure 6); needs matplotlib."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        from matplotlib.colors import LogNorm
-    except ImportError:
-        raise SpecError("--plot needs matplotlib: pip install 'cfabs[plot]'") from None
-    deltas = sorted({r.delta for r in rows})
-    epss = sorted({r.epsilon for r in rows})
-    Z = np.full((len(epss), len(deltas)), np.nan)
-    for r in rows:
-        Z[epss.index(r.epsilon), deltas.index(r.delta)] = max(r.bound, 1e-12)
-    fig, ax = plt.subplots(figsize=(6.4, 4.8))
-    if len(deltas) > 1 and len(epss) > 1:
-        mesh = ax.pcolormesh(deltas, epss, Z, norm=LogNorm(vmin=np.nanmin(Z), vmax=max(np.nanmax(Z), np.nanmin(Z) * 10)),
-                             shading="nearest", cmap="viridis")
-        fig.colorbar(mesh, ax=ax, label="bound on P(sup_j ‖x − x̂‖ ≥ ε)  (Eq_25, log scale)")
-        ax.set_ylabel("ε")
-    else:
-        xs, ys = (deltas, Z[0]) if len(deltas) > 1 else (epss, Z[:, 0])
-        ax.semilogy(xs, ys, marker="o")
-        ax.set_ylabel("bound on P(sup_j ‖x − x̂‖ ≥ ε)  (Eq_25)")
-        ax.grid(True, which="both", alpha=0.3)
-    if len(deltas) > 1 and deltas[-1] / deltas[0] >= 10:
-        ax.set_xscale("log")
-    if len(deltas) > 1 and len(epss) > 1 and epss[-1] / epss[0] >= 4:
-        ax.set_yscale("log")
-    if len(deltas) > 1:  # label the swept values themselves, not a generic log axis
-        ax.set_xticks(deltas, [f"{d:g}" for d in deltas], rotation=45 if len(deltas) > 6 else 0)
-        if len(epss) > 1:
-            ax.set_yticks(epss, [f"{e:g}" for e in epss])
-        ax.minorticks_off()
-    ax.set_xlabel("δ (state cell width)" if len(deltas) > 1 else "ε")
-    ax.set_title(title)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(out)
-    return out

@@ -35,7 +35,7 @@ import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from .bound import BoundReport, bound, theorem_bound
+from .bound import BoundReport, _mdp_key, bound, theorem_bound
 from .check import CheckReport, check
 from .errors import CertificateError, SpecError
 from .lift import AuxSubsystem, LiftedNetwork, lift
@@ -126,8 +126,6 @@ class _Class:
 
 
 def _classes(net: LiftedNetwork, report_q: list[float], report_b: list[float], keep: bool = False) -> list[_Class]:
-    from .bound import _mdp_key
-
     x0 = net.spec.initial_state
     groups: dict[bytes, _Class] = {}
     for i, a in enumerate(net.subsystems):

@@ -1,9 +1,9 @@
-"""The one exception hierarchy of cfabs.
+"""The one exception hierarchy of cfabs; each class maps to one exit code in ``cfabs.cli.main``.
 
-Every error raised on purpose by the library is a :class:`CfabsError`. Each
-subclass also subclasses the builtin that best describes it, so callers that
-only know Python's builtins still catch them (``SpecError`` is a ``ValueError``).
-The CLI maps these classes to exit codes in one place (``cfabs.cli.main``).
+Every error raised on purpose is a :class:`CfabsError`, and each subclass also
+subclasses the builtin that best describes it (``SpecError`` is a ``ValueError``).
+:class:`InputError` and its subclasses mean "invalid input" (exit 2); every other
+:class:`CfabsError` means "cannot be done or does not hold" (exit 1).
 """
 
 from __future__ import annotations
@@ -17,12 +17,12 @@ class CfabsError(Exception):
 
 @dataclass(frozen=True)
 class SpecIssue:
-    """One problem found in a spec file.
+    """One problem found in an input.
 
     Attributes
     ----------
     path : str
-        The YAML path of the offending value, e.g. ``subsystems[0].A``.
+        The YAML path of the offending value, e.g. ``subsystems[0].A`` (or an option name).
     message : str
         What was expected, what was found, and (where possible) a fix.
     line, column : int or None
@@ -35,6 +35,7 @@ class SpecIssue:
     column: int | None = None
 
     def format(self, source: str | None = None) -> str:
+        """``file:line:column: path: message``."""
         where = source or "<spec>"
         if self.line is not None:
             where += f":{self.line}:{self.column or 1}"
@@ -42,12 +43,8 @@ class SpecIssue:
         return f"{where}:{loc} {self.message}"
 
 
-class SpecError(CfabsError, ValueError):
-    """A spec file is malformed or violates a validation rule.
-
-    Carries every :class:`SpecIssue` found in the file so that all of them are
-    reported at once.
-    """
+class InputError(CfabsError, ValueError):
+    """Invalid input (exit 2): carries every :class:`SpecIssue` found, so all are reported at once."""
 
     def __init__(self, issues: list[SpecIssue] | SpecIssue | str, source: str | None = None):
         if isinstance(issues, str):
@@ -59,21 +56,47 @@ class SpecError(CfabsError, ValueError):
         super().__init__(self.__str__())
 
     def __str__(self) -> str:
+        if len(self.issues) == 1 and self.issues[0].line is None and not self.issues[0].path:
+            return (f"{self.source}: " if self.source else "") + self.issues[0].message
         head = f"{len(self.issues)} problem(s) in {self.source or 'spec'}"
         return head + ":\n" + "\n".join("  " + i.format(self.source) for i in self.issues)
 
 
-class LiftingError(CfabsError, ValueError):
-    """The M-step lifting cannot be built for this spec (e.g. nonlinear with M > 1)."""
+class SpecError(InputError):
+    """A spec file is malformed or violates a validation rule."""
+
+
+class LiftingError(SpecError):
+    """The M-step lifting cannot be built for this spec (e.g. nonlinear subsystems with M > 1)."""
+
+
+class ExactGridError(SpecError):
+    """``grid.internal: exact`` has no finite lattice for this interconnection (the message says why)."""
+
+
+class UsageError(InputError):
+    """An option or argument value is invalid (``--eps -1``, a bad ``--sweep``, a box that does not parse)."""
+
+
+class DataError(InputError):
+    """An MDP or policy directory does not fit the spec, or fails verification."""
+
+
+class MissingDependencyError(InputError, ImportError):
+    """An optional dependency is needed for what was asked (e.g. matplotlib for ``--plot``)."""
 
 
 class CertificateError(CfabsError, ValueError):
     """A certificate is missing or does not satisfy its conditions where one is required."""
 
 
-class SolverError(CfabsError, RuntimeError):
-    """A numerical solver did not return a usable answer."""
-
-
 class AbstractionError(CfabsError, ValueError):
     """A finite MDP cannot be built or written as asked (size, memory, output directory, noise form)."""
+
+
+class SynthesisError(CfabsError, ValueError):
+    """Synthesis or its output cannot be done as asked (output exists, horizon exhausted)."""
+
+
+class InternalError(CfabsError, RuntimeError):
+    """A bug: an invariant of cfabs itself does not hold (exit 70)."""

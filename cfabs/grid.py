@@ -16,6 +16,8 @@ from typing import Literal
 
 import numpy as np
 
+from .errors import ExactGridError
+
 Quantization = Literal["radius", "diameter"]
 
 
@@ -156,8 +158,6 @@ def internal_grid_from_width(W: np.ndarray, widths: np.ndarray) -> InternalGrid:
     return InternalGrid(starts=g.lo + 0.5 * g.widths, steps=g.widths, counts=g.counts, errors=errors, exact=False)
 
 
-class ExactGridError(ValueError):
-    """Raised when ``internal: exact`` has no finite lattice (message says why)."""
 
 
 def _common_step(coeffs: np.ndarray, rtol: float = 1e-9, max_denominator: int = 1000) -> float:

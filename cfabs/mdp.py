@@ -237,7 +237,7 @@ class AxisPlan:
         return R[self.positions(ix)], Sf[self.positions(ix, self.span + 1)]
 
 
-def _mean_terms(aux) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mean_terms(aux) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``)."""
     X = aux.state_grid.centres()
     tx = aux.A @ X.T
@@ -411,7 +411,7 @@ def make_plan(aux, *, quad_tol: float | None = None) -> KernelPlan | CorrelatedP
             )
         return make_correlated_plan(aux, quad_tol=QUAD_TOL if quad_tol is None else quad_tol)
     sig = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    tx, tu, tw = _mean_terms(aux)
+    tx, tu, tw = mean_terms(aux)
     g = aux.state_grid
     axes = tuple(plan_axis(float(g.lo[d]), float(g.widths[d]), int(g.counts[d]), float(sig[d]), tx[d], tu[d], tw[d])
                  for d in range(n))
@@ -601,7 +601,7 @@ def make_correlated_plan(aux, *, quad_tol: float = QUAD_TOL) -> CorrelatedPlan:
     s1, c, tau = math.sqrt(s11), s12 / s11, math.sqrt(tau2)
     g = aux.state_grid
     splits, nodes, cb, ob = _choose_rule(float(g.widths[0]), s1, c, tau, quad_tol)
-    tx, tu, tw = _mean_terms(aux)
+    tx, tu, tw = mean_terms(aux)
     return CorrelatedPlan(shape=aux.mdp_shape(), lo=(float(g.lo[0]), float(g.lo[1])),
                           width=(float(g.widths[0]), float(g.widths[1])), count=(int(g.counts[0]), int(g.counts[1])),
                           s1=s1, c=c, tau=tau, tx=np.asarray(tx, dtype=float), tu=np.asarray(tu, dtype=float),

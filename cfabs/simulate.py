@@ -77,10 +77,12 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.stats import beta as beta_dist
 
-from .errors import CertificateError, SpecError
+from .bound import bound
+from .errors import CertificateError, SpecError, UsageError
 from .lift import LiftedNetwork, lift
 from .nonlinear import phi_function
 from .spec import Spec, load_spec
+from .store.policies import Policy, load_policies
 
 #: confidence level of the Clopper–Pearson intervals
 LEVEL = 0.99
@@ -88,11 +90,8 @@ LEVEL = 0.99
 DEFAULT_BATCH_BYTES = 64 * 2**20
 #: runs whose trajectories are kept for plots
 DEFAULT_SAMPLES = 5
-POLICY_MANIFEST = "manifest.json"
 
 
-class SimulationInputError(SpecError):
-    """Policies, inputs or options that do not fit the spec (invalid usage: exit 2)."""
 
 
 # ----------------------------------------------------------------------------- statistics
@@ -151,56 +150,6 @@ class EventCheck:
 
 
 # ----------------------------------------------------------------------------- policies
-
-
-@dataclass(frozen=True)
-class Policy:
-    """A synthesized policy of one abstract subsystem (the contract of ``cfabs synthesize``).
-
-    Attributes
-    ----------
-    policy : ndarray of int, shape (T, n_x)
-        Input index at M-step t for abstract state index x.
-    inputs : ndarray, shape (n_u, m)
-        Representative inputs ν̂.
-    value : ndarray or None, shape (T + 1, n_x)
-    """
-
-    name: str
-    policy: np.ndarray
-    inputs: np.ndarray
-    value: np.ndarray | None = None
-
-
-def load_policies(path: str | Path) -> tuple[dict[str, Policy], dict[str, Any]]:
-    """Read ``policies/manifest.json`` and each subsystem's ``.npz``.
-
-    Returns
-    -------
-    (dict name -> Policy, manifest dict)
-
-    Raises
-    ------
-    SimulationInputError
-        Missing or malformed manifest or policy files.
-    """
-    from .synthesize import SynthesisInputError, read_policies
-
-    try:
-        ps = read_policies(path)  # the one reader of the synthesize contract
-    except SynthesisInputError as exc:
-        raise SimulationInputError(exc.issues, exc.source) from None
-    out: dict[str, Policy] = {}
-    for name, pol in ps.policy.items():
-        pol = np.asarray(pol)
-        inputs = np.asarray(ps.inputs[name], dtype=float)
-        if pol.ndim != 2 or not np.issubdtype(pol.dtype, np.integer):
-            raise SimulationInputError(f"{name}: 'policy' must be an integer array (T, n_x), found {pol.dtype} {pol.shape}",
-                                       str(Path(path) / POLICY_MANIFEST))
-        if inputs.ndim == 1:
-            inputs = inputs.reshape(-1, 1)
-        out[str(name)] = Policy(str(name), pol, inputs, np.asarray(ps.value[name], dtype=float))
-    return out, ps.manifest
 
 
 # ----------------------------------------------------------------------------- the coupled network
@@ -602,7 +551,7 @@ def _fixed_input(value: Any, net: LiftedNetwork) -> np.ndarray:
         names = {a.name for a in net.subsystems}
         unknown = set(map(str, value)) - names
         if unknown:
-            raise SimulationInputError(f"input given for unknown subsystem(s) {sorted(unknown)[:5]}")
+            raise UsageError(f"input given for unknown subsystem(s) {sorted(unknown)[:5]}")
         for a in net.subsystems:
             if a.name in value:
                 v = np.broadcast_to(np.asarray(value[a.name], dtype=float).ravel(), (a.m,)) if a.m else np.zeros(0)
@@ -611,9 +560,9 @@ def _fixed_input(value: Any, net: LiftedNetwork) -> np.ndarray:
         return out
     arr = np.asarray(value, dtype=float).ravel()
     if arr.size not in (1, m):
-        raise SimulationInputError(f"a fixed input needs 1 value or {m} (one per external input of the network), found {arr.size}")
+        raise UsageError(f"a fixed input needs 1 value or {m} (one per external input of the network), found {arr.size}")
     if not np.all(np.isfinite(arr)):
-        raise SimulationInputError("the fixed input must be finite")
+        raise UsageError("the fixed input must be finite")
     return np.broadcast_to(arr, (m,)).copy()
 
 
@@ -623,16 +572,16 @@ def _check_policies(policies: Mapping[str, Policy], net: LiftedNetwork, T: int) 
             continue
         p = policies.get(a.name)
         if p is None:
-            raise SimulationInputError(f"no policy for subsystem {a.name!r}; synthesize policies for this spec")
+            raise UsageError(f"no policy for subsystem {a.name!r}; synthesize policies for this spec")
         nx = a.state_grid.size
         if p.policy.ndim != 2 or p.policy.shape[1] != nx:
-            raise SimulationInputError(f"{a.name}: policy has shape {p.policy.shape}, the spec implies (T, {nx})")
+            raise UsageError(f"{a.name}: policy has shape {p.policy.shape}, the spec implies (T, {nx})")
         if p.policy.shape[0] < T:
-            raise SimulationInputError(f"{a.name}: the policy covers {p.policy.shape[0]} M-steps, the horizon is {T}")
+            raise UsageError(f"{a.name}: the policy covers {p.policy.shape[0]} M-steps, the horizon is {T}")
         if p.inputs.ndim != 2 or p.inputs.shape[1] != a.m:
-            raise SimulationInputError(f"{a.name}: policy inputs have shape {p.inputs.shape}, expected (n_u, {a.m})")
+            raise UsageError(f"{a.name}: policy inputs have shape {p.inputs.shape}, expected (n_u, {a.m})")
         if p.policy.size and (p.policy.min() < 0 or p.policy.max() >= p.inputs.shape[0]):
-            raise SimulationInputError(f"{a.name}: policy indices outside [0, {p.inputs.shape[0]})")
+            raise UsageError(f"{a.name}: policy indices outside [0, {p.inputs.shape[0]})")
 
 
 def _batch_size(cp: _Coupled, T: int, max_bytes: int) -> int:
@@ -677,22 +626,22 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
     Raises
     ------
     SpecError
-        Invalid spec, initial state outside the state set, or (``SimulationInputError``)
+        Invalid spec, initial state outside the state set, or (``UsageError``)
         policies/inputs that do not fit the spec.
     """
     t0 = time.perf_counter()
     s = spec if isinstance(spec, Spec) else load_spec(spec)
     runs = int(runs)
     if runs < 1:
-        raise SimulationInputError(f"runs must be >= 1, found {runs}")
+        raise UsageError(f"runs must be >= 1, found {runs}")
     eps_ = s.epsilon if eps is None else float(eps)
     if not (eps_ > 0 and math.isfinite(eps_)):
-        raise SimulationInputError(f"epsilon must be positive and finite, found {eps_}")
+        raise UsageError(f"epsilon must be positive and finite, found {eps_}")
     T = s.horizon if horizon is None else int(horizon)
     if T < 1:
-        raise SimulationInputError(f"horizon must be >= 1, found {T}")
+        raise UsageError(f"horizon must be >= 1, found {T}")
     if policies is not None and input is not None:
-        raise SimulationInputError("give either policies or a fixed input, not both")
+        raise UsageError("give either policies or a fixed input, not both")
     net = lift(s)
     cp = _Coupled.build(s, net)
     notes: list[str] = []
@@ -735,8 +684,6 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
     theorem = combined = exit_total = None
     problem = None
     if compute_bound:
-        from .bound import bound
-
         try:
             b = bound(s, eps_, T, mdps=mdps)
         except CertificateError as exc:
@@ -780,67 +727,3 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
 # ----------------------------------------------------------------------------- plot
 
 
-def plot_simulation(report: SimulationReport, path: str | Path, *, subsystems: int = 3) -> Path:
-    """Sample trajectories and the per-step distribution of ‖x − x̂‖, written atomically (needs matplotlib).
-
-    One panel per shown subsystem (its first coordinate): concrete x solid, abstract x̂
-    dashed with the band x̂ ± ε, a cross where the finite abstraction enters the sink
-    (x̂ continues on the unbounded lattice), the state set dotted. Last panel: box plots
-    of ‖x(jM) − x̂(jM)‖ over all runs per M-step, ε, and the fraction of runs in the sink.
-    """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise SimulationInputError("--plot needs matplotlib: pip install 'cfabs[plot]'") from None
-    spec = report.spec
-    offsets = np.concatenate([[0], np.cumsum([s.n for s in spec.subsystems])])
-    shown = list(range(min(subsystems, spec.N)))
-    T, M, eps = report.horizon, report.M, report.epsilon
-    ks = np.arange(T + 1) * M
-    fig, axes = plt.subplots(1, len(shown) + 1, figsize=(3.8 * (len(shown) + 1), 3.8), squeeze=False)
-    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, i in zip(axes[0], shown):
-        c = int(offsets[i])
-        for r in range(report.samples_x.shape[0]):
-            col = colours[r % len(colours)]
-            xh = report.samples_xh[r, :, c]
-            ax.plot(ks, report.samples_x[r, :, c], color=col, lw=1.2, label="x (concrete)" if r == 0 else None)
-            ax.plot(ks, xh, color=col, ls="--", lw=1.0, label="x̂ (abstract)" if r == 0 else None)
-            ax.fill_between(ks, xh - eps, xh + eps, color=col, alpha=0.08)
-            js = int(report.sink_step[r])
-            if js <= T:
-                ax.plot([ks[js]], [xh[js]], marker="x", color=col, ms=7, label="sink" if r == 0 else None)
-        box = spec.subsystems[i].sets.state[0]
-        for v in box:
-            ax.axhline(v, color="grey", lw=0.6, ls=":")
-        ax.set_title(f"{spec.subsystems[i].name}: x, x̂ ± ε", fontsize=9)
-        ax.set_xlabel("k")
-        if i == 0:
-            ax.legend(fontsize=7, loc="best")
-    ax = axes[0][-1]
-    ax.boxplot([col for col in report.distances.T.astype(float)], positions=ks, widths=0.6 * M, showfliers=False)
-    ax.axhline(eps, color="red", lw=1.0, label=f"ε = {eps:g}")
-    ax.set_xlabel("k = jM")
-    ax.set_ylabel("‖x(k) − x̂(k)‖")
-    ax.set_title(f"distance per step, {report.runs:,} runs", fontsize=9)
-    ax.legend(fontsize=7, loc="upper left")
-    ax2 = ax.twinx()
-    ax2.plot(ks, [np.mean(report.sink_step <= j) for j in range(T + 1)], color="black", lw=0.8, marker=".")
-    ax2.set_ylim(0, 1.02)
-    ax2.set_ylabel("fraction of runs in the sink (black)")
-    v = report.violation
-    fig.suptitle(f"{spec.name}: violation frequency {v.frequency:.4g} (99% CI [{v.interval[0]:.3g}, {v.interval[1]:.3g}])",
-                 fontsize=10)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    try:
-        fig.savefig(tmp, dpi=110)
-    finally:
-        plt.close(fig)
-    tmp.replace(out)
-    return out

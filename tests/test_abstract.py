@@ -15,7 +15,11 @@ from scipy.stats import multivariate_normal, norm
 from typer.testing import CliRunner
 
 import cfabs
-from cfabs.abstract import (
+from cfabs.cli.main import app
+from cfabs.errors import AbstractionError
+from cfabs.mdp import CorrelatedPlan, make_plan
+from cfabs.spec import parse_spec
+from cfabs.store import (
     BASE_RSS,
     FORMATS,
     build_abstraction,
@@ -27,10 +31,6 @@ from cfabs.abstract import (
     subsystem_key,
     write_abstraction,
 )
-from cfabs.cli.main import app
-from cfabs.errors import AbstractionError
-from cfabs.mdp import CorrelatedPlan, make_plan
-from cfabs.spec import parse_spec
 
 LINEAR = """
 version: 1
@@ -626,7 +626,7 @@ def test_plan_estimates_and_errors():
     plan = plan_abstraction(lifted, "dense", workers=1)
     assert plan.entries == sum(a.mdp_entries() for a in lifted.subsystems)
     assert plan.disk_bytes >= 8 * plan.entries
-    est = cfabs.abstract.estimate(lifted.subsystems[0], "sparse")
+    est = cfabs.store.estimate(lifted.subsystems[0], "sparse")
     assert est.entries == lifted.subsystems[0].mdp_entries() and est.row_bytes > 0
     with pytest.raises(AbstractionError, match="unknown format"):
         plan_abstraction(lifted, "csv")
@@ -647,11 +647,11 @@ def test_cli_builds_and_reports(tmp_path):
 
 
 def _direct_io_works(d: Path) -> bool:
-    from cfabs.abstract import DIRECT_ALIGN, _create_npy, _probe_direct
+    from cfabs.store.npyio import DIRECT_ALIGN, create_npy, probe_direct
 
     f = d / "probe.npy"
-    h = _create_npy(f, (1,), header_bytes=DIRECT_ALIGN)
-    ok = _probe_direct(f, h) is None
+    h = create_npy(f, (1,), header_bytes=DIRECT_ALIGN)
+    ok = probe_direct(f, h) is None
     f.unlink()
     return ok
 
@@ -659,7 +659,7 @@ def _direct_io_works(d: Path) -> bool:
 @pytest.mark.parametrize("workers", [1, 2])
 @pytest.mark.parametrize("chunk_bytes", [3_000, 20_000, 10**6])
 def test_dense_direct_io_is_bit_identical_and_valid_npy(tmp_path, workers, chunk_bytes):
-    from cfabs.abstract import DIRECT_ALIGN
+    from cfabs.store.npyio import DIRECT_ALIGN
 
     if not _direct_io_works(tmp_path):
         pytest.skip(f"no O_DIRECT on the file system of {tmp_path}")
@@ -693,14 +693,14 @@ def test_dense_direct_io_is_bit_identical_and_valid_npy(tmp_path, workers, chunk
 def test_dense_falls_back_to_buffered_writes_and_says_so(tmp_path, monkeypatch, workers):
     import errno
 
-    import cfabs.abstract as A
+    import cfabs.store.npyio as A
 
     def refuse(path):
         raise OSError(errno.EINVAL, "Invalid argument")
 
     spec = parse_spec(LINEAR)
     refs = {a.name: build_abstraction(a, "dense").dense() for a in cfabs.lift(spec).subsystems}
-    monkeypatch.setattr(A, "_open_direct", refuse)
+    monkeypatch.setattr(A, "open_direct", refuse)
     res = write_abstraction(spec, tmp_path / "b", format="dense", workers=workers, chunk_bytes=20_000)
     assert res.manifest["io"] == "buffered" and "O_DIRECT unavailable" in res.manifest["io_fallback"]
     assert all(s["io"] == "buffered" and "Invalid argument" in s["io_fallback"] for s in res.manifest["subsystems"])
@@ -719,11 +719,11 @@ def test_dense_falls_back_to_buffered_writes_and_says_so(tmp_path, monkeypatch, 
 def test_a_failing_direct_write_falls_back_per_chunk_and_is_recorded(tmp_path, monkeypatch):
     import errno
 
-    import cfabs.abstract as A
+    import cfabs.store.npyio as A
 
     if not _direct_io_works(tmp_path):
         pytest.skip(f"no O_DIRECT on the file system of {tmp_path}")
-    real, calls = A._open_direct, []
+    real, calls = A.open_direct, []
 
     def flaky(path):  # the probe of each file succeeds; the third chunk's direct write does not
         calls.append(path)
@@ -732,7 +732,7 @@ def test_a_failing_direct_write_falls_back_per_chunk_and_is_recorded(tmp_path, m
         return real(path)
 
     spec = parse_spec(LINEAR.replace("state: 0.1,", "state: 0.05,"))
-    monkeypatch.setattr(A, "_open_direct", flaky)
+    monkeypatch.setattr(A, "open_direct", flaky)
     res = write_abstraction(spec, tmp_path / "f", format="dense", workers=1, chunk_bytes=20_000)
     subs = {s["name"]: s for s in res.manifest["subsystems"]}
     assert res.manifest["io"] == "buffered" and "O_DIRECT write failed" in res.manifest["io_fallback"]

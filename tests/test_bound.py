@@ -30,9 +30,10 @@ from scipy.stats import norm
 from typer.testing import CliRunner
 
 import cfabs
-from cfabs.bound import bound, parse_sweep, sweep
+from cfabs.bound import bound, sweep
 from cfabs.cli.main import app
-from cfabs.errors import CertificateError, SpecError
+from cfabs.cli.parse import parse_sweep
+from cfabs.errors import CertificateError, InputError, SpecError
 
 # traffic ring (specs/traffic-ring-50.yaml) with the paper's certificate
 N_CELLS, PI, KAPPA_HAT, DELTA, EPS, T_D = 50, 1.47, 0.99, 0.02, 1.0, 10
@@ -277,7 +278,7 @@ def test_combined_bound_adds_horizon_times_truncation():
 
 def test_exit_mass_from_mdps_directory(runner, tmp_path):
     """``cfabs bound --mdps DIR`` reads the MDPs of ``cfabs abstract`` and gives the closed-form exit mass."""
-    from cfabs.abstract import write_abstraction
+    from cfabs.store import write_abstraction
 
     a, sigma, x0 = 0.5, 0.3, 0.125
     p = tmp_path / "exit.yaml"
@@ -294,7 +295,7 @@ def test_exit_mass_from_mdps_directory(runner, tmp_path):
 
 def test_mdps_of_other_dynamics_are_refused(runner, tmp_path):
     """MDPs built for σ = 0.3 must not give the exit mass of a spec with σ = 10 (same shapes)."""
-    from cfabs.abstract import write_abstraction
+    from cfabs.store import write_abstraction
 
     built = tmp_path / "built.yaml"
     built.write_text(exit_spec(sigma=0.3, horizon=2))
@@ -316,7 +317,7 @@ def test_mdps_of_other_dynamics_are_refused(runner, tmp_path):
 
 def test_mdps_not_covering_the_spec_is_an_error():
     s = cfabs.parse_spec(exit_spec())
-    with pytest.raises(SpecError, match="do not cover"):
+    with pytest.raises(InputError, match="do not cover"):
         bound(s, mdps={})
 
 
@@ -470,7 +471,7 @@ def test_parse_sweep_forms():
     assert name == "eps"
     np.testing.assert_allclose(vals, [0.5, 1.0, 2.0])
     for bad in ("delta", "gamma=1", "eps=0,1", "delta=a:b:c", "eps="):
-        with pytest.raises(SpecError):
+        with pytest.raises(InputError):
             parse_sweep(bad)
 
 

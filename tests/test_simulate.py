@@ -23,8 +23,10 @@ from typer.testing import CliRunner
 import cfabs
 from cfabs.certify import apply_certificates, certify
 from cfabs.cli import app
-from cfabs.simulate import EventCheck, SimulationInputError, clopper_pearson, load_policies, simulate
+from cfabs.errors import InputError
+from cfabs.simulate import EventCheck, clopper_pearson, simulate
 from cfabs.specfile import dump_spec
+from cfabs.store.policies import load_policies
 
 SPECS = Path(__file__).resolve().parents[1] / "specs"
 
@@ -194,12 +196,12 @@ def test_policies_match_the_fixed_input(certified, tmp_path):
 
 def test_policy_errors(certified, tmp_path):
     spec = cfabs.load_spec(certified)
-    with pytest.raises(SimulationInputError, match="manifest.json"):
+    with pytest.raises(InputError, match="manifest.json"):
         simulate(spec, runs=10, policies=tmp_path, compute_bound=False)
     pdir = _write_policies(tmp_path, spec, index=7)  # only 3 input points
-    with pytest.raises(SimulationInputError, match="outside"):
+    with pytest.raises(InputError, match="outside"):
         simulate(spec, runs=10, policies=pdir, compute_bound=False)
-    with pytest.raises(SimulationInputError, match="not both"):
+    with pytest.raises(InputError, match="not both"):
         simulate(spec, runs=10, policies=pdir, input=0.0, compute_bound=False)
 
 
@@ -257,7 +259,7 @@ def test_cli_no_guarantee_exit_1(runner):
 
 def test_wrong_bound_is_violated(monkeypatch):
     """A (wrong) bound of 0 against a frequent event must be reported as VIOLATED."""
-    bound_module = importlib.import_module("cfabs.bound")  # the package attribute cfabs.bound is the function
+    bound_module = importlib.import_module("cfabs.simulate")  # simulate calls the bound it imported
 
     fake = SimpleNamespace(bound=0.0, combined_bound=None, exit=None, notes=[])
     monkeypatch.setattr(bound_module, "bound", lambda *a, **k: fake)
@@ -266,7 +268,7 @@ def test_wrong_bound_is_violated(monkeypatch):
 
 
 def test_cli_violated_exit_code(runner, monkeypatch, tmp_path):
-    bound_module = importlib.import_module("cfabs.bound")  # the package attribute cfabs.bound is the function
+    bound_module = importlib.import_module("cfabs.simulate")  # simulate calls the bound it imported
 
     fake = SimpleNamespace(bound=0.0, combined_bound=None, exit=None, notes=[])
     monkeypatch.setattr(bound_module, "bound", lambda *a, **k: fake)

@@ -14,21 +14,16 @@ from scipy.stats import norm
 from typer.testing import CliRunner
 
 import cfabs
-from cfabs.abstract import build_abstraction, load_abstraction, write_abstraction
 from cfabs.bound import bound
 from cfabs.cli.main import app
+from cfabs.controller import Controller
+from cfabs.dp import safety_dp, stream_q_values
+from cfabs.errors import InputError, SynthesisError
+from cfabs.safety import internal_mask, parse_safe
 from cfabs.spec import parse_spec
-from cfabs.synthesize import (
-    Controller,
-    SynthesisError,
-    SynthesisInputError,
-    internal_mask,
-    noise_independent,
-    parse_safe,
-    read_policies,
-    safety_dp,
-    synthesize,
-)
+from cfabs.store import build_abstraction, load_abstraction, write_abstraction
+from cfabs.store.policies import read_policies
+from cfabs.synthesize import noise_independent, synthesize
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -154,10 +149,18 @@ def test_closed_form_constant_input():
 
 
 class _Fake:
-    """A dense random MDP with the blocks protocol."""
+    """A dense random MDP with the MDP protocol of cfabs.dp, streamed one row at a time."""
+
+    format, error_bound, truncation = "dense", 0.0, 0.0
 
     def __init__(self, P):
         self.P, self.shape = P, P.shape
+
+    def dense(self):
+        return self.P
+
+    def q_values(self, v_ext, max_bytes=0):
+        return stream_q_values(self, v_ext, max_bytes)
 
     def blocks(self, max_bytes=0):
         for x in range(self.shape[0]):
@@ -337,19 +340,19 @@ def test_parse_safe_forms(tmp_path):
     assert per["x1"].tolist() == [[-0.5, 0.5]] and per["x2"].tolist() == [[-0.9, 0.9]]
     for bad, msg in (("[1, 0]", "lo < hi"), ("[a, b]", "expected a number"), ("nope.yaml", "neither a box"),
                      ("[[0, 1], [0, 1]]", "1 pair"), ("[0, 1, 2]", "two bounds")):
-        with pytest.raises(SynthesisInputError, match=msg):
+        with pytest.raises(InputError, match=msg):
             parse_safe(bad, lifted)
     f.write_text(json.dumps({"x1": [0, 1]}))
-    with pytest.raises(SynthesisInputError, match="no safe box for subsystem"):
+    with pytest.raises(InputError, match="no safe box for subsystem"):
         parse_safe(str(f), lifted)
     f.write_text(json.dumps({"x9": [0, 1], "*": [0, 1]}))
-    with pytest.raises(SynthesisInputError, match="unknown subsystem"):
+    with pytest.raises(InputError, match="unknown subsystem"):
         parse_safe(str(f), lifted)
 
 
 def test_empty_shrunk_box_is_refused():
     spec = parse_spec(ONE)
-    with pytest.raises(SynthesisInputError, match="shrunk by"):
+    with pytest.raises(InputError, match="shrunk by"):
         synthesize(spec, _in_memory(spec), "[0, 0.15]", epsilon=0.1, guarantee=False)
 
 
@@ -391,7 +394,7 @@ def test_controller_schedule_and_policies_from_disk(tmp_path):
     sched = ctrl.schedule(nu)
     assert sched.shape == (2, 1) and sched[0, 0] == 0.0 and sched[1, 0] == nu[0]
     other = parse_spec(LINEAR.replace("name: small-linear", "name: other"))
-    with pytest.raises(SynthesisInputError, match="another spec"):
+    with pytest.raises(InputError, match="another spec"):
         Controller(other, tmp_path / "pol")
 
 
@@ -449,7 +452,7 @@ def test_cli_hash_mismatch_is_an_error(built, tmp_path):
     synthesize(parse_spec(LINEAR, source=spec), d / "mdps", "[-0.8,0.8]", guarantee=False).write(out)
     m2 = tmp_path / "m2"
     write_abstraction(parse_spec(LINEAR, source=spec), m2, workers=1, format="dense")
-    with pytest.raises(SynthesisInputError, match="other MDPs"):
+    with pytest.raises(InputError, match="other MDPs"):
         read_policies(out, parse_spec(LINEAR, source=spec), m2)
 
 

@@ -10,7 +10,10 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
 from rich.table import Table
 
-from ..abstract import (
+from ..errors import AbstractionError
+from ..lift import lift
+from ..spec import load_spec
+from ..store import (
     DEFAULT_CHUNK_BYTES,
     DEFAULT_FORMAT,
     DEFAULT_MAX_ENTRIES,
@@ -18,13 +21,11 @@ from ..abstract import (
     AbstractionPlan,
     check_plan,
     fmt_bytes,
-    parse_size,
     plan_abstraction,
     write_abstraction,
 )
-from ..errors import AbstractionError
-from ..lift import lift
-from ..spec import load_spec
+from .outcome import Outcome
+from .parse import parse_size
 from .render import print_json, stdout_console
 
 
@@ -42,7 +43,7 @@ def run(
     dry_run: Annotated[bool, typer.Option("--dry-run", help="Print sizes and the memory estimate; build nothing.")] = False,
     force: Annotated[bool, typer.Option("--force", help="Replace an existing output directory.")] = False,
     json_out: Annotated[bool, typer.Option("--json", help="Print the plan (and manifest) as JSON.")] = False,
-) -> None:
+) -> Outcome | None:
     """Build the finite MDPs of every auxiliary subsystem (algo:MC_app) into one directory.
 
     Exit 0 on success, 1 when the run is refused (memory, size, existing
@@ -66,7 +67,7 @@ def run(
             except AbstractionError as exc:
                 verdict = str(exc)
             print_json({**plan.to_dict(), "verdict": verdict})
-            raise typer.Exit(0 if verdict == "ok" else 1)
+            return Outcome.of(verdict == "ok")
         render_plan(plan, console)
         check_plan(plan, max_entries=int(max_entries), out=out)
         console.print(f"  dry run: nothing written; `cfabs abstract {spec} --out {out}"

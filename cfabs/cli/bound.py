@@ -9,10 +9,13 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from ..bound import BoundReport, bound, parse_sweep, plot_sweep, sweep
+from ..bound import BoundReport, bound, sweep
 from ..check import check
 from ..errors import SpecError
+from ..plot import plot_sweep
 from ..spec import load_spec
+from .outcome import Outcome
+from .parse import parse_sweep
 from .render import fmt_count, fmt_num, print_json, stdout_console
 
 
@@ -25,7 +28,7 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     sweeps: Annotated[list[str] | None, typer.Option("--sweep", help="delta=START:STOP:NUM or eps=A,B,C (repeatable).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="With --sweep: write the bound over (δ, ε) to this PNG.")] = None,
-) -> None:
+) -> Outcome | None:
     """The guaranteed probability that the network stays within ε of its abstraction (Thm_1a, Eq_25).
 
     Runs the checks of `cfabs check` first and exits 1 without a guarantee
@@ -80,8 +83,7 @@ def run(
         print_json(b.to_dict())
     else:
         render(b)
-    if b.vacuous:
-        raise typer.Exit(1)
+    return Outcome.of(not b.vacuous)
 
 
 def _bytes(n: float) -> str:

@@ -13,6 +13,7 @@ from ..check import check
 from ..errors import CertificateError
 from ..spec import load_spec
 from ..specfile import write_spec_atomic
+from .outcome import Outcome
 from .render import fmt_num, print_json, stdout_console, styled
 
 
@@ -22,7 +23,7 @@ def run(
     eps: Annotated[float | None, typer.Option("--eps", help="ε of the objective (default: the spec's).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the outcome as JSON.")] = False,
     all_: Annotated[bool, typer.Option("--all", help="Re-optimise every certificate, not only the missing ones.")] = False,
-) -> None:
+) -> Outcome | None:
     """Find certificates for which every condition holds and that minimise the Eq_25 bound.
 
     Exit 0 when certified (solver optimal and the independent check passes),
@@ -53,8 +54,7 @@ def run(
         print_json(d)
     else:
         render(result, written, console)
-    if result.status != "certified":
-        raise typer.Exit(1)
+    return Outcome.of(result.status == "certified")
 
 
 def render(result: CertifyResult, written: Path | None, console) -> None:

@@ -14,6 +14,7 @@ from ..errors import SpecError
 from ..grid import Quantization
 from ..lmi import DEFAULT_TOL
 from ..spec import load_spec
+from .outcome import Outcome
 from .render import fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
 
 
@@ -22,7 +23,7 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per spec (a list for several).")] = False,
     tol: Annotated[float, typer.Option("--tol", min=0.0, help="Relative tolerance of the margins.")] = DEFAULT_TOL,
     quantization: Annotated[str, typer.Option("--quantization", help="radius (tight, default) or diameter (the paper's).")] = "radius",
-) -> None:
+) -> Outcome | None:
     """Validate specs and verify every condition of the method.
 
     Exit 0 when every condition of every spec holds, 1 when some condition
@@ -32,7 +33,7 @@ def run(
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
     q: Quantization = quantization  # type: ignore[assignment]
     results: list[dict] = []
-    code = 0
+    outcome = Outcome.OK
     console = stdout_console()
     for path in specs:
         try:
@@ -41,7 +42,7 @@ def run(
                 msg = "M is \"auto\": no M has been chosen yet; run `cfabs certify` to choose M and the certificates"
                 print(f"{path}: {msg}", file=sys.stderr)
                 results.append({"spec": str(path), "name": spec.name, "verdict": "fail", "M": "auto", "problems": [msg]})
-                code = max(code, 1)
+                outcome = _worst(outcome, Outcome.FAILS)
                 continue
             report = check(spec, tol=tol, quantization=q)
         except SpecError as exc:
@@ -49,17 +50,22 @@ def run(
             results.append({"spec": str(path), "verdict": "invalid",
                             "errors": [{"path": i.path, "line": i.line, "column": i.column, "message": i.message}
                                        for i in exc.issues]})
-            code = 2
+            outcome = Outcome.INVALID
             continue
         if not report.passed:
-            code = max(code, 1)
+            outcome = _worst(outcome, Outcome.FAILS)
         if json_out:
             results.append(report.to_dict())
         else:
             render(report, console)
     if json_out:
         print_json(results[0] if len(results) == 1 else results)
-    raise typer.Exit(code)
+    return outcome
+
+
+def _worst(a: Outcome, b: Outcome) -> Outcome:
+    order = (Outcome.OK, Outcome.FAILS, Outcome.INVALID)
+    return max(a, b, key=order.index)
 
 
 def render(report: CheckReport, console) -> None:

@@ -10,6 +10,7 @@ from rich.table import Table
 
 from ..lift import lift
 from ..spec import load_spec
+from .outcome import Outcome
 from .render import fmt_box, fmt_count, fmt_matrix, print_json, stdout_console
 
 
@@ -17,7 +18,7 @@ def run(
     spec: Annotated[Path, typer.Argument(help="Spec file.", show_default=False)],
     json_out: Annotated[bool, typer.Option("--json", help="Print the lifted network as JSON.")] = False,
     M: Annotated[int | None, typer.Option("--M", min=1, help="Lift with this M instead of the spec's.")] = None,
-) -> None:
+) -> Outcome | None:
     """Show the auxiliary subsystems: Ã_i, B_i, D̃_i, G_a, noise covariances, W̃_i and grid sizes."""
     net = lift(load_spec(spec), M=M)
     if json_out:

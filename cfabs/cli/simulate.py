@@ -8,8 +8,10 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
-from ..simulate import SimulationReport, plot_simulation, simulate
+from ..plot import plot_simulation
+from ..simulate import SimulationReport, simulate
 from ..spec import load_spec
+from .outcome import Outcome
 from .render import fmt_num, print_json, stdout_console
 
 
@@ -25,7 +27,7 @@ def run(
                                                                "external input of the network (comma list).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="Write sample trajectories and the distance distribution here.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
-) -> None:
+) -> Outcome | None:
     """Run the concrete network beside its abstraction, coupled as in the proofs, and test the Eq_25 bound.
 
     Reports the empirical probability that sup_j ‖x(jM) − x̂(jM)‖ ≥ ε (the sink
@@ -58,8 +60,7 @@ def run(
         print_json(d)
     else:
         render(rep, plot)
-    if rep.verdict != "consistent" or rep.vacuous:
-        raise typer.Exit(1)
+    return Outcome.of(rep.verdict == "consistent" and not rep.vacuous)
 
 
 _LABEL = {"violation": "violation (≥ ε or sink)", "distance": "‖x − x̂‖ ≥ ε before sink", "sink": "sink"}

@@ -10,9 +10,13 @@ import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from ..abstract import parse_size
+from ..dp import DEFAULT_CACHE_BYTES
+from ..errors import SynthesisError
+from ..plot import plot_policies
 from ..spec import load_spec
-from ..synthesize import ADVERSARIES, DEFAULT_CACHE_BYTES, SynthesisError, SynthesisResult, plot_policies, synthesize
+from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
+from .outcome import Outcome
+from .parse import parse_size
 from .render import fmt_box, fmt_num, print_json, stdout_console
 
 
@@ -36,7 +40,7 @@ def run(
     max_memory: Annotated[str | None, typer.Option("--max-memory", help="Hold an MDP in memory when its dense array fits "
                                                                         "this (default 512M); otherwise stream it from disk.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
-) -> None:
+) -> Outcome | None:
     """Safety controllers per subsystem by max-min dynamic programming on its MDP (convention 9).
 
     Maximises over external inputs and minimises over internal inputs (an
@@ -84,8 +88,7 @@ def run(
     else:
         render(result, out, plots, seconds)
     g = result.guarantee
-    if require_guarantee and (g is None or g.vacuous):
-        raise typer.Exit(1)
+    return Outcome.of(not (require_guarantee and (g is None or g.vacuous)))
 
 
 def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> None:

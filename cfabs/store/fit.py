@@ -1,0 +1,85 @@
+"""The one check that finite MDPs fit a spec, for every command that reads MDPs."""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+from ..dp import MDP
+from ..errors import DataError
+from ..lift import AuxSubsystem
+from ..spec import Spec
+from .identity import subsystem_key
+from .read import load_abstraction
+from .sizing import MANIFEST
+
+
+@dataclass(frozen=True)
+class FittedMDPs:
+    """MDPs checked against a spec: the mapping, the sha256 of the directory's manifest, and where they came from."""
+
+    mdps: Mapping[str, MDP]
+    manifest_sha256: str | None
+    source: str
+
+
+def _manifest_digest(d: Path) -> str | None:
+    p = d / MANIFEST
+    return hashlib.sha256(p.read_bytes()).hexdigest() if p.is_file() else None
+
+
+def open_mdps(mdps: str | Path | Mapping[str, MDP], subsystems: Sequence[AuxSubsystem], spec: Spec, M: int, *,
+              same_spec: bool = False) -> FittedMDPs:
+    """Open (a directory) or take (a mapping) the MDPs of ``subsystems`` and check that they fit.
+
+    Fits means: the manifest's M and each subsystem's identity (``subsystem_key``: dynamics,
+    noise, inputs, grids) match, every subsystem is covered and every shape matches. With
+    ``same_spec`` the manifest must also record this spec's text hash (policies record it).
+
+    Raises
+    ------
+    DataError
+        Not an abstraction directory, or MDPs built for something else (the message says what).
+    """
+    if isinstance(mdps, (str, Path)):
+        d = Path(mdps)
+        if not (d / MANIFEST).is_file():
+            raise DataError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create it with "
+                            f"`cfabs abstract {spec.source or 'SPEC'} --out {d}`", str(d))
+        ab: Mapping[str, MDP] = load_abstraction(d)
+        digest, source = _manifest_digest(d), f"mdps:{d}"
+    else:
+        ab, source = mdps, "given"
+        path = getattr(mdps, "path", None)
+        digest = _manifest_digest(Path(path)) if path is not None else None
+    man = getattr(ab, "manifest", None)
+    if isinstance(man, Mapping):
+        _check_manifest(man, subsystems, spec, M, source, same_spec)
+    missing = [a.name for a in subsystems if a.name not in ab]
+    if missing:
+        raise DataError(f"the MDPs ({source}) do not cover subsystem(s) {missing[:5]}; rebuild them with `cfabs abstract`")
+    for a in subsystems:
+        if tuple(ab[a.name].shape) != tuple(a.mdp_shape()):
+            raise DataError(f"MDP of {a.name!r} has shape {tuple(ab[a.name].shape)}, the spec implies "
+                            f"{a.mdp_shape()}; rebuild it with `cfabs abstract`")
+    return FittedMDPs(mdps=ab, manifest_sha256=digest, source=source)
+
+
+def _check_manifest(man: Mapping[str, object], subsystems: Sequence[AuxSubsystem], spec: Spec, M: int, source: str,
+                    same_spec: bool) -> None:
+    spec_entry = man.get("spec")
+    built = spec_entry.get("sha256") if isinstance(spec_entry, Mapping) else None
+    if same_spec and built is not None and built != spec.text_hash:
+        raise DataError(f"the MDPs ({source}) were built from another spec (sha256 {str(built)[:12]}…, this spec "
+                        f"{spec.text_hash[:12]}…); rebuild them with `cfabs abstract {spec.source or 'SPEC'}`")
+    m_built = man.get("M")
+    if isinstance(m_built, int) and m_built != int(M):
+        raise DataError(f"the MDPs ({source}) were built with M = {m_built}, the spec gives M = {M}; rebuild them")
+    entries = man.get("subsystems")
+    groups = {e.get("name"): e.get("group") for e in entries if isinstance(e, Mapping)} if isinstance(entries, list) else {}
+    stale = [a.name for a in subsystems if a.name in groups and groups[a.name] != subsystem_key(a)]
+    if stale:
+        raise DataError(f"the MDPs ({source}) of {stale[:5]} were built for other dynamics, noise, inputs or grids "
+                        "than this spec; rebuild them with `cfabs abstract`")

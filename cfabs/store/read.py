@@ -1,0 +1,355 @@
+"""Reading abstractions: the per-format backends, :class:`SubsystemMDP` and :func:`load_abstraction`."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections.abc import Iterator, Mapping
+from pathlib import Path
+
+import numpy as np
+
+from ..dp import stream_q_values, worst_case_exit
+from ..errors import AbstractionError
+from ..grid import BoxGrid, InternalGrid
+from ..lift import AuxSubsystem
+from ..mdp import KernelPlan, make_plan, single_transition
+from .npyio import NpyFile, plan_from_arrays
+from .sizing import DEFAULT_FORMAT, MANIFEST, check_format, storage_format
+from .workers import sparse_pieces
+
+
+class LatticeBackend:
+    def __init__(self, plan: KernelPlan, arrays: list[tuple[object, object]]):
+        self.plan, self.arrays = plan, arrays  # arrays: per axis (C, S) as ndarray or NpyFile
+
+    def _lat(self, ix: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        out = []
+        for a, (C, S) in zip(self.plan.axes, self.arrays):
+            r = ix if a.x_outer else 0
+            if isinstance(C, NpyFile):
+                out.append((C.read(r, r + 1)[0], S.read(r, r + 1)[0]))
+            else:
+                out.append((C[r], S[r]))
+        return out
+
+    def q_values(self, v_ext: np.ndarray) -> np.ndarray | None:
+        """Q[x, w, u] = Σ_x' P[x, w, u, x'] v_ext[x'] straight from the lattice (1-D plans), else None.
+
+        A row is the strided slice ``C[p + Q j]``, j < N, of the lattice of cell
+        masses, so Σ_j C[p + Q j] v_j for *every* lattice position p is one
+        correlation per residue class p mod Q; each (x̂, ŵ, ν̂) then reads its
+        value at its own position. Cost O(lattice · N) instead of O(entries).
+        """
+        if len(self.plan.axes) != 1:
+            return None
+        from scipy.signal import correlate
+
+        a = self.plan.axes[0]
+        nx, nw, nu, _ = self.plan.shape
+        N, Q = a.count, a.Q
+        v, v_sink = np.asarray(v_ext[:N], dtype=float), float(v_ext[N])
+        out = np.empty((nx, nw, nu))
+        current, ql, Sf = None, None, None
+        for ix in range(nx):
+            r = ix if a.x_outer else 0
+            if r != current:
+                C, S = self._lat(ix)[0]
+                Cf = np.ascontiguousarray(C, dtype=float).reshape(-1)
+                T = -(-Cf.size // Q)
+                A = np.zeros(T * Q)
+                A[: Cf.size] = Cf
+                ql = correlate(A.reshape(T, Q), v[:, None], mode="valid").reshape(-1)
+                Sf = np.ascontiguousarray(S, dtype=float).reshape(-1)
+                current = r
+            out[ix] = ql[a.positions(ix)] + v_sink * Sf[a.positions(ix, a.span + 1)]
+        return out
+
+    def rows(self, xs: int, xe: int) -> np.ndarray:
+        nx, nw, nu, nxp = self.plan.shape
+        out = np.empty((xe - xs, nw, nu, nxp))
+        shared = self._lat(0) if self.plan.x_shared else None
+        for i, ix in enumerate(range(xs, xe)):
+            self.plan.fill_row(shared if shared is not None else self._lat(ix), ix, out[i])
+        return out
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray:
+        return single_transition(self.plan, self._lat(ix), ix, iw, iu)
+
+
+class DenseBackend:
+    def __init__(self, P: np.ndarray | NpyFile):
+        self.P = P
+
+    def rows(self, xs: int, xe: int) -> np.ndarray:
+        return self.P.read(xs, xe) if isinstance(self.P, NpyFile) else np.array(self.P[xs:xe])
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray:
+        if isinstance(self.P, NpyFile):
+            f = self.P
+            nw, nu, nxp = f.shape[1:]
+            off = f.offset + (((ix * nw) + iw) * nu + iu) * nxp * 8
+            out = np.empty(nxp)
+            with open(f.path, "rb", buffering=0) as fh:
+                os.preadv(fh.fileno(), [memoryview(out).cast("B")], off)
+            return out
+        return np.array(self.P[ix, iw, iu])
+
+
+class CSRBackend:
+    """CSR rows (x, w, u) -> columns x' (sink last); arrays in memory or in .npy files."""
+
+    def __init__(self, shape: tuple[int, int, int, int], indptr, indices, data):
+        self.shape, self.indptr, self.indices, self.data = shape, indptr, indices, data
+
+    @staticmethod
+    def _get(a, s: int, e: int) -> np.ndarray:
+        return a.read(s, e) if isinstance(a, NpyFile) else np.asarray(a[s:e])
+
+    def rows(self, xs: int, xe: int) -> np.ndarray:
+        nx, nw, nu, nxp = self.shape
+        r0, r1 = xs * nw * nu, xe * nw * nu
+        ip = self._get(self.indptr, r0, r1 + 1)
+        cols = self._get(self.indices, int(ip[0]), int(ip[-1]))
+        vals = self._get(self.data, int(ip[0]), int(ip[-1]))
+        out = np.zeros((r1 - r0, nxp))
+        rid = np.repeat(np.arange(r1 - r0), np.diff(ip))
+        out[rid, cols] = vals
+        return out.reshape(xe - xs, nw, nu, nxp)
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray:
+        nx, nw, nu, nxp = self.shape
+        r = (ix * nw + iw) * nu + iu
+        ip = self._get(self.indptr, r, r + 2)
+        out = np.zeros(nxp)
+        out[self._get(self.indices, int(ip[0]), int(ip[1]))] = self._get(self.data, int(ip[0]), int(ip[1]))
+        return out
+
+
+class PrismBackend(CSRBackend):
+    """Reads the PRISM ``.tra`` once (small by construction) into CSR."""
+
+    def __init__(self, shape: tuple[int, int, int, int], tra: Path):
+        nx, nw, nu, nxp = shape
+        arr = np.loadtxt(tra, skiprows=1, dtype=np.float64, ndmin=2)
+        src, ch, dst, p = arr[:, 0].astype(np.int64), arr[:, 1].astype(np.int64), arr[:, 2].astype(np.int64), arr[:, 3]
+        keep = src < nx
+        row = src[keep] * nw * nu + ch[keep]
+        order = np.lexsort((dst[keep], row))
+        row, cols, vals = row[order], dst[keep][order], p[keep][order]
+        indptr = np.zeros(nx * nw * nu + 1, dtype=np.int64)
+        np.add.at(indptr, row + 1, 1)
+        super().__init__(shape, np.cumsum(indptr), cols, vals)
+
+
+class SubsystemMDP:
+    """The finite MDP of one auxiliary subsystem (``algo:MC_app``), streamed from disk or held in memory.
+
+    Attributes
+    ----------
+    name : str
+    format : str
+    shape : (n_x, n_w, n_u, n_x + 1)
+        ``P[x, w, u, x']``, sink last.
+    inputs : ndarray (n_u, m)
+        Representative external inputs ν̂.
+    truncation : float
+        Largest probability mass moved into the sink per row by a ``sparse`` cutoff (0 for exact formats).
+    error_bound : float
+        Bound on |stored - eq:trans_prob| for every entry: lattice positions (product method), the
+        quadrature bound with rounding allowance (correlated noise, :class:`cfabs.mdp.CorrelatedPlan`)
+        and the sharing bound (:func:`sharing_error`); the manifest's ``error_bound``.
+    """
+
+    def __init__(self, name: str, fmt: str, shape: tuple[int, int, int, int], state_grid: BoxGrid,
+                 internal_grid: InternalGrid, inputs: np.ndarray, backend, truncation: float = 0.0,
+                 error_bound: float = 0.0, noise_cov: np.ndarray | None = None):
+        self.name, self.format, self.shape = name, fmt, tuple(int(s) for s in shape)
+        self.state_grid, self.internal_grid, self.inputs = state_grid, internal_grid, np.asarray(inputs, dtype=float)
+        self._backend = backend
+        self.truncation, self.error_bound = float(truncation), float(error_bound)
+        self.noise_cov = noise_cov
+
+    def __repr__(self) -> str:
+        return f"SubsystemMDP({self.name!r}, format={self.format!r}, shape={self.shape})"
+
+    @property
+    def states(self) -> np.ndarray:
+        """Representative states x̂ (cell centres), shape (n_x, n)."""
+        return self.state_grid.centres()
+
+    @property
+    def internal_inputs(self) -> np.ndarray:
+        """Representative internal inputs ŵ, shape (n_w, p')."""
+        return self.internal_grid.points()
+
+    @property
+    def row_bytes(self) -> int:
+        """Bytes of one x̂ row ``P[x]``."""
+        return int(np.prod(self.shape[1:])) * 8
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray:
+        """``T(· | x̂_ix, ŵ_iw, ν̂_iu)``: length n_x + 1, sink last."""
+        nx, nw, nu, _ = self.shape
+        for v, n, what in ((ix, nx, "ix"), (iw, nw, "iw"), (iu, nu, "iu")):
+            if not 0 <= int(v) < n:
+                raise IndexError(f"{what} = {v} outside [0, {n})")
+        return self._backend.transition(int(ix), int(iw), int(iu))
+
+    def rows(self, xs: int, xe: int) -> np.ndarray:
+        """``P[xs:xe]`` as float64, shape (xe - xs, n_w, n_u, n_x + 1)."""
+        return self._backend.rows(int(xs), int(xe))
+
+    def blocks(self, max_bytes: int = 2**27) -> Iterator[tuple[int, int, np.ndarray]]:
+        """Yield ``(x_start, x_stop, P[x_start:x_stop])`` covering all states, each ≤ max_bytes (≥ one row)."""
+        nx = self.shape[0]
+        step = max(1, int(max_bytes) // self.row_bytes)
+        for xs in range(0, nx, step):
+            xe = min(nx, xs + step)
+            yield xs, xe, self.rows(xs, xe)
+
+    def dense(self) -> np.ndarray:
+        """The whole ``P[x, w, u, x']`` in memory (only for MDPs that fit)."""
+        return self.rows(0, self.shape[0])
+
+    def q_values(self, v_ext: np.ndarray, max_bytes: int = 2**27) -> np.ndarray:
+        """Q[x, w, u] = Σ_x' P[x, w, u, x'] v_ext[x'] (``v_ext`` has n_x + 1 entries, sink last).
+
+        One-dimensional lattice MDPs use a correlation on the lattice (no row is
+        materialised); every other format streams :meth:`blocks`.
+        """
+        v_ext = np.asarray(v_ext, dtype=float)
+        fast = getattr(self._backend, "q_values", None)
+        if fast is not None:
+            q = fast(v_ext)
+            if q is not None:
+                return q
+        return stream_q_values(self, v_ext, max_bytes)
+
+
+def build_abstraction(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, cutoff: float = 0.0) -> SubsystemMDP:
+    """The finite MDP of ``aux`` in memory, without touching disk (for small MDPs).
+
+    ``format`` ``lattice`` (default) keeps the lattices only, ``dense`` the full
+    array, ``sparse`` a CSR with ``cutoff`` (dropped mass into the sink).
+    """
+    check_format(format)
+    if format == "prism":
+        raise AbstractionError("build_abstraction keeps MDPs in memory; prism is a file format (use write_abstraction)")
+    plan = make_plan(aux)
+    format = storage_format(plan, format)
+    nx = plan.shape[0]
+    trunc = 0.0
+    if format == "lattice":
+        arrays = []
+        for a in plan.axes:
+            lats = [a.lattice(ix) for ix in (range(nx) if a.x_outer else range(1))]
+            arrays.append((np.stack([c for c, _ in lats]), np.stack([s for _, s in lats])))
+        backend = LatticeBackend(plan, arrays)
+    else:
+        P = plan.rows(0, nx)
+        if format == "dense":
+            backend = DenseBackend(P)
+        else:
+            counts, cols, vals, trunc = sparse_pieces(P.reshape(-1, plan.shape[3]), cutoff)
+            backend = CSRBackend(plan.shape, np.concatenate([[0], np.cumsum(counts)]), cols, vals)
+    return SubsystemMDP(aux.name, format, plan.shape, aux.state_grid, aux.internal_grid, aux.inputs, backend,
+                        truncation=trunc, error_bound=plan.error_bound, noise_cov=aux.noise_cov)
+
+
+class Abstraction(Mapping[str, SubsystemMDP]):
+    """A loaded output directory: subsystem name -> :class:`SubsystemMDP`; ``.manifest`` holds the JSON."""
+
+    def __init__(self, path: Path, manifest: dict, subs: dict[str, SubsystemMDP]):
+        self.path, self.manifest, self._subs = path, manifest, subs
+
+    def __getitem__(self, k: str) -> SubsystemMDP:
+        return self._subs[k]
+
+    def __iter__(self):
+        return iter(self._subs)
+
+    def __len__(self) -> int:
+        return len(self._subs)
+
+
+def load_abstraction(path: str | Path) -> Abstraction:
+    """Open an output directory of ``cfabs abstract``: a mapping subsystem name -> :class:`SubsystemMDP`.
+
+    Data are read lazily with ``pread``; subsystems sharing files share one backend.
+    """
+    d = Path(path)
+    mf = d / MANIFEST
+    if not mf.is_file():
+        raise AbstractionError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create one with `cfabs abstract`")
+    manifest = json.loads(mf.read_text())
+    backends: dict[str, object] = {}
+    subs: dict[str, SubsystemMDP] = {}
+    for s in manifest["subsystems"]:
+        shape = tuple(s["shape"])
+        fmt = s["format"]
+        files = s["files"]
+        if s["group"] not in backends:
+            if fmt == "lattice":
+                with np.load(d / files[0]) as z:
+                    plan = plan_from_arrays(dict(z))
+                arrays = [(NpyFile(d / files[1 + 2 * k]), NpyFile(d / files[2 + 2 * k])) for k in range(len(plan.axes))]
+                backends[s["group"]] = LatticeBackend(plan, arrays)
+            elif fmt == "dense":
+                backends[s["group"]] = DenseBackend(NpyFile(d / files[0]))
+            elif fmt == "sparse":
+                backends[s["group"]] = CSRBackend(shape, *(NpyFile(d / f) for f in files[:3]))
+            elif fmt == "prism":
+                backends[s["group"]] = LazyPrism(shape, d / files[0])
+            else:
+                raise AbstractionError(f"{mf}: unknown format {fmt!r}")
+        sg = s["state_grid"]
+        ig = s["internal_grid"]
+        state_grid = BoxGrid(lo=np.array(sg["lo"], dtype=float), widths=np.array(sg["widths"], dtype=float),
+                             counts=np.array(sg["counts"], dtype=np.int64))
+        internal_grid = InternalGrid(starts=np.array(ig["starts"], dtype=float), steps=np.array(ig["steps"], dtype=float),
+                                     counts=np.array(ig["counts"], dtype=np.int64), errors=np.zeros(len(ig["counts"])),
+                                     exact=bool(ig["exact"]))
+        inputs = np.array(s["inputs"], dtype=float).reshape(len(s["inputs"]), s["input_dim"])
+        subs[s["name"]] = SubsystemMDP(s["name"], fmt, shape, state_grid, internal_grid, inputs, backends[s["group"]],
+                                       truncation=s["truncation"],
+                                       error_bound=s.get("error_bound", s.get("lattice_error_bound", 0.0)),
+                                       noise_cov=np.array(s["noise_cov"]))
+    return Abstraction(d, manifest, subs)
+
+
+class LazyPrism:
+    def __init__(self, shape, tra: Path):
+        self.shape, self.tra, self._csr = shape, tra, None
+
+    def _get(self) -> PrismBackend:
+        if self._csr is None:
+            self._csr = PrismBackend(self.shape, self.tra)
+        return self._csr
+
+    def rows(self, xs: int, xe: int) -> np.ndarray:
+        return self._get().rows(xs, xe)
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray:
+        return self._get().transition(ix, iw, iu)
+
+
+
+
+
+def sink_reachability(mdp: SubsystemMDP, steps: int, *, maximize: bool = True, max_bytes: int = 2**27) -> np.ndarray:
+    """P(reach the sink within ``steps``) from each state, worst (max) or best (min) over all (w, u) choices.
+
+    Finite-horizon value iteration on :meth:`SubsystemMDP.q_values` (PAPER-GUIDE
+    convention 8). Returns shape (n_x,). The worst case is
+    :func:`cfabs.dp.worst_case_exit`.
+    """
+    if maximize:
+        return worst_case_exit(mdp, int(steps), max_bytes)
+    nx = mdp.shape[0]
+    v = np.zeros(nx + 1)
+    v[nx] = 1.0
+    for _ in range(int(steps)):
+        q = mdp.q_values(v, max_bytes=max_bytes)
+        v[:nx] = np.clip(q.reshape(nx, -1).min(axis=1), 0.0, 1.0)
+    return v[:nx].copy()

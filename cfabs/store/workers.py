@@ -1,0 +1,324 @@
+"""Chunk computation on local worker processes: one chunk of ``P[x, w, u, x']`` per task, written or returned."""
+
+from __future__ import annotations
+
+import errno
+import io
+import mmap
+import multiprocessing as mp
+import os
+import queue
+import signal
+import traceback
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..errors import AbstractionError
+from ..mdp import KernelPlan
+from . import npyio
+from .npyio import DIRECT_ALIGN, aligned_buffer, pwrite_all
+
+
+@dataclass(frozen=True)
+class Task:
+    """Rows ``P[xs:xe, ws:we]``: several whole x̂ rows (ws = 0, we = n_w) or part of one (xe = xs + 1)."""
+
+    tid: int
+    group: int
+    xs: int
+    xe: int
+    ws: int = 0
+    we: int | None = None
+
+
+@dataclass(frozen=True)
+class Job:
+    """What every worker needs: plans, format, output files (picklable)."""
+
+    format: str
+    plans: tuple[KernelPlan, ...]
+    files: tuple[dict, ...]
+    cutoff: float
+    formats: tuple[str, ...] = ()  # per group (storage_format); empty: ``format`` for all
+
+
+def sparse_pieces(P: np.ndarray, cutoff: float, *, scratch: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """CSR pieces of rows P (r, n_x + 1): counts, columns, values, max dropped mass per row.
+
+    Entries below ``cutoff`` (and zeros) are dropped, their mass added to the sink
+    (last column, always kept). With ``scratch`` P may be overwritten (saves a copy).
+    About 4.5 bytes of temporaries per byte of P at full density (mask, flat index, values, columns).
+    """
+    nxp = P.shape[1]
+    nx = nxp - 1
+    keep = P > 0 if cutoff <= 0 else P >= cutoff
+    keep[:, nx] = True
+    idx = np.flatnonzero(keep)
+    counts = keep.sum(axis=1, dtype=np.int64)
+    del keep
+    vals = P.reshape(-1)[idx]
+    dropped_max = 0.0
+    if cutoff > 0:
+        W = P if scratch else P.copy()
+        W.reshape(-1)[idx] = 0.0  # what remains in the body is the dropped mass
+        dropped = W[:, :nx].sum(axis=1)
+        del W
+        vals[np.cumsum(counts) - 1] += dropped  # the sink is the last stored entry of each row
+        dropped_max = float(dropped.max(initial=0.0))
+    np.remainder(idx, nxp, out=idx)
+    return counts, idx.astype(np.uint32), vals, dropped_max
+
+
+def _prism_text(P: np.ndarray, xs: int, nw: int, nu: int, ws: int = 0) -> bytes:
+    """PRISM/Storm transition lines ``s c t p`` for rows of x̂ ``xs ...`` (P of shape (r, n_w', n_u, n_x + 1)).
+
+    ``P`` holds internal inputs ``ws .. ws + n_w'`` of each x̂ row (n_w' = P.shape[1]).
+    """
+    r, nwc = P.shape[0], P.shape[1]
+    flat = P.reshape(r * nwc * nu, -1)
+    rows, cols = np.nonzero(flat > 0)
+    src = xs + rows // (nwc * nu)
+    choice = ws * nu + rows % (nwc * nu)
+    buf = io.StringIO()
+    np.savetxt(buf, np.column_stack([src, choice, cols]), fmt="%d %d %d", delimiter=" ")
+    lines = buf.getvalue().splitlines()
+    vals = flat[rows, cols]
+    return "".join(f"{a} {v!r}\n" for a, v in zip(lines, vals.tolist())).encode()
+
+
+def _compute(job: Job, task: Task, buf: dict) -> tuple[int, object]:
+    """Do one chunk; write it (lattice, dense) or return its payload (sparse, prism). Returns (entries, payload)."""
+    plan = job.plans[task.group]
+    files = job.files[task.group]
+    fmt = job.formats[task.group] if job.formats else job.format
+    nx, nw, nu, nxp = plan.shape
+    entries = (task.xe - task.xs) * nw * nu * nxp
+    if fmt == "lattice":
+        fd_cache = {}
+        try:
+            for d in range(len(plan.axes)):
+                for kind in ("C", "S"):
+                    fd_cache[(d, kind)] = os.open(files[f"{kind}{d}"], os.O_WRONLY)
+            for d, a in enumerate(plan.axes):
+                if a.x_outer:
+                    ixs = range(task.xs, task.xe)
+                elif task.xs == 0:
+                    ixs = range(0, 1)
+                else:
+                    continue
+                hC, hS = files[f"hC{d}"], files[f"hS{d}"]
+                for ix in ixs:
+                    C, S = a.lattice(ix)
+                    row = ix if a.x_outer else 0
+                    pwrite_all(fd_cache[(d, "C")], C, hC + row * C.size * 8)
+                    pwrite_all(fd_cache[(d, "S")], S, hS + row * S.size * 8)
+        finally:
+            for fd in fd_cache.values():
+                os.close(fd)
+        return entries, None
+    rows = task.xe - task.xs
+    ws, we = task.ws, (nw if task.we is None else task.we)
+    entries = rows * (we - ws) * nu * nxp
+    shape = (rows, we - ws, nu, nxp)
+    direct = fmt == "dense" and files.get("io") == "direct"
+    off = files["hP"] + ((task.xs * nw) + ws) * nu * nxp * 8 if fmt == "dense" else 0
+    if direct:
+        # page-aligned memory with one page of slack, kept while large enough (fresh pages would fault
+        # in again): the chunk sits at its file offset mod 4096, so file pages fall on memory pages.
+        # Workers that defer writes (_worker_main) alternate two buffers: one computing, one being written.
+        buf.pop("P", None)
+        buf["key"] = None
+        mms = buf.setdefault("mms", [None, None])
+        bi = buf.get("bi", 0) if buf.get("defer") else 0
+        buf["bi"] = 1 - bi
+        if mms[bi] is None or len(mms[bi]) < entries * 8 + DIRECT_ALIGN:
+            mms[bi] = None
+            mms[bi] = aligned_buffer(entries * 8 + DIRECT_ALIGN)
+        buf["mm"] = mms[bi]
+        buf["P"] = np.frombuffer(buf["mm"], dtype=np.float64, count=entries, offset=off % DIRECT_ALIGN).reshape(shape)
+    elif buf.get("key") != (task.group, rows, we - ws):
+        buf.pop("P", None)
+        buf["key"], buf["P"] = (task.group, rows, we - ws), np.empty(shape)
+    if buf.get("group") != task.group:
+        buf["group"], buf["lat_ix"] = task.group, None
+        buf["shared"] = plan.lattices(0) if plan.x_shared else None
+    cache = buf["shared"]
+    if cache is None and rows == 1:  # a row split over ŵ: compute its lattices once
+        if buf["lat_ix"] != task.xs:
+            buf["lat"], buf["lat_ix"] = None, None
+            buf["lat"], buf["lat_ix"] = plan.lattices(task.xs), task.xs
+        cache = buf["lat"]
+    P = plan.rows(task.xs, task.xe, out=buf["P"], cache=cache, ws=ws, we=we)
+    if fmt == "dense":
+        if direct:
+            buf.pop("P", None)  # drop the view: the payload below only copies the unaligned ends
+            args = (files["P"], buf.pop("mm"), off % DIRECT_ALIGN, off, entries * 8)
+            if buf.get("defer"):
+                return entries, _DeferredWrite(args)
+            return entries, write_direct(*args)
+        fd = os.open(files["P"], os.O_WRONLY)
+        try:
+            pwrite_all(fd, P, off)
+        finally:
+            os.close(fd)
+        return entries, None
+    if fmt == "sparse":
+        return entries, sparse_pieces(P.reshape(-1, nxp), job.cutoff, scratch=True)
+    return entries, _prism_text(P, task.xs, nw, nu, ws)
+
+
+def write_direct(path: str, mm: mmap.mmap, shift: int, off: int, n: int) -> tuple[str | None, list[tuple[int, bytes]]]:
+    """Write bytes ``mm[shift:shift + n]`` to file offset ``off`` of ``path``, the page-aligned interior with ``O_DIRECT``.
+
+    ``shift == off % DIRECT_ALIGN``, so file page boundaries fall on page boundaries of ``mm``. The
+    unaligned head ``[off, ceil(off))`` and tail ``[floor(off + n), off + n)`` share pages with the
+    neighbouring chunks (or end the file); they are returned as ``(offset, bytes)`` for the parent to
+    write buffered (pages no direct write touches). Returns ``(None, ends)``, or ``(reason, ends)``
+    when the direct write failed and the interior was written buffered instead.
+    """
+    A = DIRECT_ALIGN
+    a, b = -(-off // A) * A, (off + n) // A * A
+    if b <= a:  # no whole page inside this chunk
+        return None, [(off, bytes(mm[shift:shift + n]))]
+    ends = []
+    if a > off:
+        ends.append((off, bytes(mm[shift:shift + a - off])))
+    if b < off + n:
+        ends.append((b, bytes(mm[shift + b - off:shift + n])))
+    mv = memoryview(mm)[shift + a - off:shift + b - off]
+    pos = a
+    try:
+        fd = npyio.open_direct(path)
+        try:
+            while mv.nbytes:
+                k = os.pwrite(fd, mv, pos)
+                if k <= 0 or k % A:
+                    raise OSError(errno.EIO, f"short O_DIRECT write ({k} bytes)")
+                mv, pos = mv[k:], pos + k
+        finally:
+            os.close(fd)
+    except OSError as e:
+        fd = os.open(path, os.O_WRONLY)
+        try:
+            pwrite_all(fd, np.frombuffer(mv, dtype=np.uint8), pos)
+        finally:
+            os.close(fd)
+        return f"an O_DIRECT write failed ({e}); chunks written buffered", ends
+    return None, ends
+
+
+@dataclass(frozen=True)
+class _DeferredWrite:
+    """A direct write :func:`_compute` leaves to the worker's writer thread (arguments of :func:`write_direct`)."""
+
+    args: tuple
+
+
+def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
+    """Worker process: take chunks until a ``None`` arrives; report each (or the error) on ``results``.
+
+    Direct writes of dense chunks run on a writer thread (``os.pwrite`` releases the GIL) while
+    the next chunk is computed into the other of two buffers; a chunk is reported once written.
+    """
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and cleans up
+    buf: dict = {"defer": True}
+    parent = os.getppid()
+    pool = ThreadPoolExecutor(max_workers=1)
+    inflight: list = []  # [(task, entries, future)], at most one
+
+    def flush() -> bool:
+        while inflight:
+            t, e, fut = inflight.pop()
+            try:
+                payload = fut.result()
+            except BaseException:  # noqa: BLE001 - reported to the parent, which raises
+                results.put((t.tid, "error", traceback.format_exc()))
+                return False
+            results.put((t.tid, "ok", (e, payload)))
+        return True
+
+    try:
+        while True:
+            try:
+                task = tasks.get_nowait() if inflight else tasks.get(timeout=1.0)
+            except queue.Empty:
+                if not flush():
+                    return
+                if os.getppid() != parent:  # the parent was killed: do not linger
+                    return
+                continue
+            if task is None:
+                flush()
+                return
+            try:
+                entries, payload = _compute(job, task, buf)
+            except BaseException:  # noqa: BLE001 - reported to the parent, which raises
+                results.put((task.tid, "error", traceback.format_exc()))
+                return
+            if not flush():  # the previous chunk's write (its buffer is the next one to compute into)
+                return
+            if isinstance(payload, _DeferredWrite):
+                inflight.append((task, entries, pool.submit(write_direct, *payload.args)))
+            else:
+                results.put((task.tid, "ok", (entries, payload)))
+    finally:
+        pool.shutdown(wait=True)
+
+
+def run_tasks(job: Job, tasks: list[Task], workers: int, on_result: Callable[[Task, int, object], None]) -> None:
+    """Run ``tasks`` (in order when ``workers == 1``); call ``on_result`` in task order."""
+    if workers <= 1 or len(tasks) <= 1:
+        buf: dict = {}
+        for t in tasks:
+            entries, payload = _compute(job, t, buf)
+            on_result(t, entries, payload)
+        return
+    ctx = mp.get_context("fork") if "fork" in mp.get_all_start_methods() else mp.get_context("spawn")
+    tq, rq = ctx.Queue(), ctx.Queue()
+    procs = [ctx.Process(target=_worker_main, args=(job, tq, rq), daemon=True) for _ in range(min(workers, len(tasks)))]
+    for p in procs:
+        p.start()
+    try:
+        # sparse/prism results wait in the parent (2 per worker, see plan_abstraction); dense and lattice
+        # results are small, so more tasks in flight keep the workers' writer threads busy
+        window = (2 if set(job.formats or (job.format,)) & {"sparse", "prism"} else 4) * len(procs)
+        sent = 0
+        for _ in range(min(window, len(tasks))):
+            tq.put(tasks[sent])
+            sent += 1
+        pending: dict[int, tuple[int, object]] = {}
+        nxt = 0
+        while nxt < len(tasks):
+            try:
+                tid, kind, data = rq.get(timeout=1.0)
+            except queue.Empty:
+                dead = [p for p in procs if not p.is_alive() and p.exitcode not in (0, None)]
+                if dead:
+                    raise AbstractionError(f"a worker process died (exit code {dead[0].exitcode}); "
+                                           "try fewer --workers or a lower --max-memory") from None
+                continue
+            if kind == "error":
+                raise AbstractionError(f"a worker failed on chunk {tid}:\n{data}")
+            pending[tid] = data
+            while nxt in pending:
+                entries, payload = pending.pop(nxt)
+                on_result(tasks[nxt], entries, payload)
+                nxt += 1
+                if sent < len(tasks):
+                    tq.put(tasks[sent])
+                    sent += 1
+        for _ in procs:
+            tq.put(None)
+        for p in procs:
+            p.join(timeout=10)
+    finally:
+        for p in procs:
+            if p.is_alive():
+                p.terminate()
+        for p in procs:
+            p.join(timeout=5)
+        tq.close()
+        rq.close()

@@ -1,0 +1,336 @@
+"""Writing an abstraction directory (``algo:MC_app``) atomically: files per group, ordered writers, the manifest."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import AbstractionError
+from ..lift import AuxSubsystem, LiftedNetwork, lift
+from ..spec import Spec, load_spec
+from .atomic import write_dir_atomic
+from .npyio import DIRECT_ALIGN, create_npy, npy_header, plan_arrays, probe_direct, pwrite_all
+from .sizing import (
+    DEFAULT_CHUNK_BYTES,
+    DEFAULT_FORMAT,
+    DEFAULT_MAX_ENTRIES,
+    MANIFEST,
+    AbstractionPlan,
+    ProgressFn,
+    SubsystemGroup,
+    check_format,
+    check_plan,
+    plan_abstraction,
+    storage_format,
+)
+from .workers import Job, Task, run_tasks
+
+
+def init_cells(lifted: LiftedNetwork, members: list[AuxSubsystem]) -> list[int]:
+    """Cells holding each member's initial state (all cells when one lies outside its state set)."""
+    x0 = lifted.spec.initial_state
+    cells = set()
+    for a in members:
+        xi = x0[lifted.state_offsets[a.index]:lifted.state_offsets[a.index + 1]]
+        k = int(a.state_grid.index_of(xi)[0])
+        if k < 0:
+            return list(range(a.state_grid.size))
+        cells.add(k)
+    return sorted(cells)
+
+
+def _prepare_files(d: Path, g: SubsystemGroup, idx: int, fmt: str, direct_io: bool | None = None) -> tuple[dict, list[str]]:
+    """Create the group's output files; return worker-side file info and the file names.
+
+    A ``dense`` file gets a page-sized header; ``files["io"]`` is ``"direct"`` when ``O_DIRECT``
+    works on it (probed by rewriting the header) and ``direct_io`` is not False, else ``"buffered"``
+    with the reason in ``files["io_fallback"]``. ``direct_io=True`` refuses to fall back.
+    """
+    stem = f"{idx:03d}-{g.aux.name}"
+    nx, nw, nu, nxp = g.plan.shape
+    files: dict = {}
+    names: list[str] = []
+    if fmt == "lattice":
+        np.savez(d / f"{stem}.plan.npz", **plan_arrays(g.plan))
+        names.append(f"{stem}.plan.npz")
+        for k, a in enumerate(g.plan.axes):
+            n_rows = nx if a.x_outer else 1
+            for kind, width in (("C", a.L), ("S", a.span + 1)):
+                name = f"{stem}.{kind}{k}.npy"
+                files[f"h{kind}{k}"] = create_npy(d / name, (n_rows, a.nb_u * a.nb_w, width))
+                files[f"{kind}{k}"] = str(d / name)
+                names.append(name)
+    elif fmt == "dense":
+        name = f"{stem}.npy"
+        files["hP"] = create_npy(d / name, (nx, nw, nu, nxp), header_bytes=DIRECT_ALIGN)
+        files["P"] = str(d / name)
+        why = "buffered I/O requested" if direct_io is False else probe_direct(d / name, files["hP"])
+        if why is not None and direct_io:
+            raise AbstractionError(f"direct I/O was required but {why} ({d})")
+        files["io"], files["io_fallback"] = ("buffered", why) if why else ("direct", None)
+        names.append(name)
+    elif fmt == "sparse":
+        names += [f"{stem}.indptr.npy", f"{stem}.indices.npy", f"{stem}.data.npy"]
+    else:
+        names += [f"{stem}.tra", f"{stem}.sta", f"{stem}.lab", f"{stem}.storm.tra", f"{stem}.storm.lab"]
+    return files, names
+
+
+class _OrderedWriter:
+    """Parent-side writer of chunk payloads that must be appended in order (sparse, prism)."""
+
+    def __init__(self, d: Path, stem: str, fmt: str, shape: tuple[int, int, int, int], init: list[int],
+                 counts: tuple[int, ...]):
+        self.d, self.stem, self.fmt, self.shape, self.init, self.shape_counts = d, stem, fmt, shape, init, counts
+        nx, nw, nu, nxp = shape
+        self.truncation = 0.0
+        self.nnz = 0
+        self.rows_done = 0
+        if fmt == "sparse":
+            self.indptr = open(d / f"{stem}.indptr.npy", "wb")
+            self.indptr.write(npy_header((nx * nw * nu + 1,), "<i8"))
+            self.indptr.write(np.zeros(1, dtype="<i8").tobytes())
+            self.indices = open(d / f"{stem}.indices.npy", "wb")
+            self.data = open(d / f"{stem}.data.npy", "wb")
+            self.indices.write(b"\0" * 128)
+            self.data.write(b"\0" * 128)
+        else:
+            self.body = open(d / f"{stem}.body.tmp", "wb")
+
+    def add(self, payload) -> None:
+        if self.fmt == "sparse":
+            counts, cols, vals, dropped = payload
+            self.indptr.write((self.nnz + np.cumsum(counts)).astype("<i8").tobytes())
+            self.indices.write(cols.astype("<u4").tobytes())
+            self.data.write(vals.astype("<f8").tobytes())
+            self.nnz += int(counts.sum())
+            self.truncation = max(self.truncation, dropped)
+        else:
+            self.nnz += payload.count(b"\n")
+            self.body.write(payload)
+
+    def close(self) -> None:
+        nx, nw, nu, nxp = self.shape
+        if self.fmt == "sparse":
+            for f, dt in ((self.indices, "<u4"), (self.data, "<f8")):
+                head = npy_header((self.nnz,), dt)
+                if len(head) != 128:
+                    raise AbstractionError("internal: unexpected .npy header length")
+                f.seek(0)
+                f.write(head)
+                f.close()
+            self.indptr.close()
+            return
+        self.body.write(f"{nx} 0 {nx} 1\n".encode())
+        self.body.close()
+        body = self.d / f"{self.stem}.body.tmp"
+        n_states, n_choices, n_trans = nx + 1, nx * nw * nu + 1, self.nnz + 1
+        for name, head in ((f"{self.stem}.tra", f"{n_states} {n_choices} {n_trans}\n"), (f"{self.stem}.storm.tra", "mdp\n")):
+            with open(self.d / name, "wb") as out, open(body, "rb") as src:
+                out.write(head.encode())
+                shutil.copyfileobj(src, out, 2**22)
+        body.unlink()
+        counts = self.shape_counts
+        with open(self.d / f"{self.stem}.sta", "w") as f:
+            names = ",".join(f"x{k}" for k in range(len(counts))) if len(counts) > 1 else "x"
+            f.write(f"({names})\n")
+            idx = np.array(np.unravel_index(np.arange(nx), counts)).T
+            for s, row in enumerate(idx):
+                f.write(f"{s}:({','.join(str(int(v)) for v in row)})\n")
+            f.write(f"{nx}:({','.join('-1' for _ in counts)})\n")
+        init = set(self.init)
+        with open(self.d / f"{self.stem}.lab", "w") as f:
+            f.write('0="init" 1="sink"\n')
+            for s in sorted(init):
+                f.write(f"{s}: 0\n")
+            f.write(f"{nx}: 1\n")
+        with open(self.d / f"{self.stem}.storm.lab", "w") as f:
+            f.write("#DECLARATION\ninit sink\n#END\n")
+            for s in sorted(init):
+                f.write(f"{s} init\n")
+            f.write(f"{nx} sink\n")
+
+
+@dataclass
+class BuildResult:
+    """What :func:`write_abstraction` did."""
+
+    out: Path
+    plan: AbstractionPlan
+    manifest: dict
+    seconds: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+
+def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str = DEFAULT_FORMAT,
+                      workers: int | None = None, max_memory: int | None = None, force: bool = False,
+                      cutoff: float | None = None, max_entries: int = DEFAULT_MAX_ENTRIES,
+                      chunk_bytes: int = DEFAULT_CHUNK_BYTES, M: int | None = None,
+                      progress: ProgressFn | None = None,
+                      on_plan: Callable[[AbstractionPlan], None] | None = None,
+                      direct_io: bool | None = None) -> BuildResult:
+    """Build every auxiliary subsystem's finite MDP (``algo:MC_app``) into the directory ``out``.
+
+    The directory is built in a temporary sibling and renamed at the end: an
+    error or Ctrl-C leaves no (partial) ``out``. Identical subsystems share one
+    set of files.
+
+    Parameters
+    ----------
+    spec : Spec or path
+    out : path
+        Output directory; refused when it exists unless ``force``.
+    format : {"lattice", "dense", "sparse", "prism"}
+    workers : int, optional
+        Local processes (default: all cores).
+    max_memory : int, optional
+        Bytes; a run whose peak estimate exceeds it is refused (default: half the RAM).
+    cutoff : float, optional
+        ``sparse`` only: entries below it are dropped into the sink (default 0: only zeros).
+    progress : callable(done_entries, total_entries), optional
+    on_plan : callable(AbstractionPlan), optional
+        Called with the plan (sizes, estimates) before any work starts.
+    direct_io : bool, optional
+        ``dense`` files: None (default) writes with ``O_DIRECT`` where the file system allows it
+        and falls back to buffered writes otherwise; False always buffered; True refuses to fall
+        back. The manifest records what was done (``io``, ``io_fallback``, per subsystem and overall).
+
+    Raises
+    ------
+    AbstractionError
+        Output exists without ``force``, memory or size limits exceeded, bad options.
+    """
+    t0 = time.perf_counter()
+    spec = spec if isinstance(spec, Spec) else load_spec(spec)
+    check_format(format)
+    if cutoff is not None and format != "sparse":
+        raise AbstractionError("--cutoff applies only to --format sparse")
+    cutoff = 0.0 if cutoff is None else float(cutoff)
+    if not (0.0 <= cutoff < 1.0):
+        raise AbstractionError(f"--cutoff must be in [0, 1), found {cutoff}")
+    out = Path(out)
+    lifted = lift(spec, M=M)
+    plan = plan_abstraction(lifted, format, workers=workers, max_memory=max_memory, chunk_bytes=chunk_bytes, cutoff=cutoff)
+    if on_plan is not None:
+        on_plan(plan)
+    if out.exists() and not force:
+        raise AbstractionError(f"{out} exists; pass --force to replace it")
+    check_plan(plan, max_entries=max_entries, out=out)
+
+    def fill(tmp: Path) -> dict:
+        manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io)
+        manifest["seconds"] = time.perf_counter() - t0
+        with open(tmp / MANIFEST, "w") as f:
+            json.dump(manifest, f, indent=1)
+        return manifest
+
+    manifest = write_dir_atomic(out, fill, force=force, error=AbstractionError)
+    return BuildResult(out=out, plan=plan, manifest=manifest, seconds=time.perf_counter() - t0)
+
+
+def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progress: ProgressFn | None,
+                direct_io: bool | None = None) -> dict:
+    lifted = plan.lifted
+    files, names, writers, tasks, fmts = [], [], [], [], []
+    top = fmt
+    for gi, g in enumerate(plan.groups):
+        fmt = storage_format(g.plan, top)
+        fmts.append(fmt)
+        f, n = _prepare_files(d, g, gi, fmt, direct_io)
+        files.append(f)
+        names.append(n)
+        stem = f"{gi:03d}-{g.aux.name}"
+        if fmt in ("sparse", "prism"):
+            writers.append(_OrderedWriter(d, stem, fmt, g.plan.shape, init_cells(lifted, g.members),
+                                          tuple(int(c) for c in g.aux.state_grid.counts)))
+        else:
+            writers.append(None)
+        nx, nw = g.plan.shape[:2]
+        step, wstep = g.est.chunk_rows, g.est.chunk_w or nw
+        if fmt == "lattice" and not any(a.x_outer for a in g.plan.axes):
+            step = nx
+        for xs in range(0, nx, step):
+            if wstep >= nw:
+                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=min(nx, xs + step)))
+                continue
+            for ws in range(0, nw, wstep):  # one x̂ row split over ŵ (rows stay in CSR / file order)
+                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=xs + 1, ws=ws, we=min(nw, ws + wstep)))
+    total = plan.entries
+    done = 0
+    fmt = top
+    job = Job(format=fmt, plans=tuple(g.plan for g in plan.groups), files=tuple(files), cutoff=cutoff,
+               formats=tuple(fmts))
+
+    end_fds: dict[int, int] = {}  # buffered descriptors for the unaligned ends of directly written chunks
+
+    def on_result(task: Task, entries: int, payload) -> None:
+        nonlocal done
+        w = writers[task.group]
+        if w is not None:
+            w.add(payload)
+        elif payload is not None:  # dense, direct I/O: (fallback reason or None, [(offset, bytes)])
+            why, ends = payload
+            if why and not files[task.group]["io_fallback"]:
+                files[task.group]["io"], files[task.group]["io_fallback"] = "buffered", why
+            if ends and task.group not in end_fds:
+                end_fds[task.group] = os.open(files[task.group]["P"], os.O_WRONLY)
+            for off, data in ends:
+                pwrite_all(end_fds[task.group], np.frombuffer(data, dtype=np.uint8), off)
+        done += entries
+        if progress is not None:
+            progress(done, total)
+
+    if progress is not None:
+        progress(0, total)
+    try:
+        run_tasks(job, tasks, plan.workers, on_result)
+    finally:
+        for fd in end_fds.values():
+            os.close(fd)
+    for w in writers:
+        if w is not None:
+            w.close()
+    subs = []
+    for gi, g in enumerate(plan.groups):
+        w = writers[gi]
+        size = sum((d / n).stat().st_size for n in names[gi])
+        trunc = w.truncation if w is not None and fmt == "sparse" else 0.0
+        for a in g.members:
+            subs.append({
+                "name": a.name, "index": a.index, "group": g.key, "files": names[gi], "file": names[gi][0],
+                "format": fmts[gi], "shared": len(g.members) > 1, "built_from": g.aux.name,
+                "shape": list(g.plan.shape), "entries": g.est.entries, "bytes": size,
+                "grid": {"states": a.state_grid.size, "internal_inputs": a.internal_grid.size, "inputs": int(a.inputs.shape[0]),
+                         "state_counts": a.state_grid.counts.tolist()},
+                "state_grid": {"lo": a.state_grid.lo.tolist(), "widths": a.state_grid.widths.tolist(),
+                               "counts": a.state_grid.counts.tolist()},
+                "internal_grid": {"starts": a.internal_grid.starts.tolist(), "steps": a.internal_grid.steps.tolist(),
+                                  "counts": a.internal_grid.counts.tolist(), "exact": bool(a.internal_grid.exact)},
+                "inputs": a.inputs.tolist(), "input_dim": int(a.inputs.shape[1]),
+                "noise_cov": a.noise_cov.tolist(),
+                "truncation": trunc, "cutoff": cutoff if fmt == "sparse" else 0.0,
+                "lattice_error_bound": g.plan.lattice_error_bound,
+                "quadrature_error_bound": g.plan.quadrature_error_bound,
+                "sharing_error_bound": g.sharing.get(a.name, 0.0),
+                "error_bound": g.error_bound(a),
+                "method": g.plan.method,
+                "init_states": init_cells(lifted, [a]) if fmt == "prism" else None,
+                "io": files[gi].get("io", "buffered"), "io_fallback": files[gi].get("io_fallback"),
+            })
+    spec = lifted.spec
+    return {"cfabs_abstraction": 1, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
+                                             "sha256": spec.text_hash},
+            "M": lifted.M, "format": fmt, "entries": plan.entries,
+            "entries_all_subsystems": sum(len(g.members) * g.est.entries for g in plan.groups),
+            "bytes": sum((d / n).stat().st_size for gn in names for n in gn),
+            "monolithic": plan.monolithic(), "workers": plan.workers,
+            "io": "direct" if subs and all(x["io"] == "direct" for x in subs) else "buffered",
+            "io_fallback": next((x["io_fallback"] for x in subs if x["io_fallback"]), None),
+            "subsystems": subs}
