@@ -1,25 +1,9 @@
 """The guaranteed probabilistic error (``Thm_1a``, ``Eq_25``), honestly stated.
 
-Network constants (PAPER-GUIDE convention 7, ``overall-error``), for quadratic
-V_i = e_iᵀ M̃_i e_i and V = Σ μ_i V_i:
-
-* α(s) = min_i(μ_i λmin(M̃_i)) s², since ‖e‖² = Σ‖e_i‖²;
-* κ(r) = (1 − μ̄) min_i(1 − κ̂_i) r when some β_i > 0, else min_i(1 − κ̂_i) r;
-* ψ = ψ_local + ψ_β with ψ_local = Σ μ_i ψ_i, ψ_i = c_i q_i² (``Eq_55a``/``Eq_555a``).
-
-ψ_β is a tighter valid variant of ``overall-error`` (derivation in
-``docs/derivations.md``): with d = w̄ − ŵ (‖d_i‖ ≤ β_i), C = G_aᵀ X11 + X21
-(the w-columns of [G_a; I]ᵀ X_cmp) and X11 = diag(μ_i X̄_i^{11}),
-
-    ψ_β = ‖β‖² σmax(C)² / μ̄² + Σ_i μ_i max(0, λmax(X̄_i^{11})) β_i²,
-
-which never exceeds the paper's ‖β‖²(λmax(P)/μ̄² + ρ(X_cmp)).
-
-The theorem assumes the quantizer covers every point the abstract dynamics
-reach; the finite MDP sends that mass to a sink (convention 8). The *exit mass*
-— the worst-case probability, over external and internal inputs, that some
-abstract subsystem reaches the sink within the horizon (union bound over
-subsystems) — is added to the theorem's bound to give the *combined bound*.
+Network constants α, κ, ψ (``overall-error`` with quadratic V_i), the tighter ψ_β term,
+both branches of ``Eq_25``, and the *combined bound*: the theorem's bound plus the exit
+mass (the worst-case probability that some abstract subsystem reaches the sink) and the
+stored MDPs' per-row errors. Derivations: ``docs/derivations.md`` §2–4 and §10.
 """
 
 from __future__ import annotations
@@ -355,7 +339,7 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     horizon : int, optional
         T_d in M-steps (default: the spec's ``horizon``).
     quantization : {"radius", "diameter"}
-        The quantization error convention (PAPER-GUIDE convention 4).
+        The quantization error convention (convention 4).
     mdps : path or mapping, optional
         MDPs for the exit mass (see :func:`exit_mass`).
 

@@ -175,9 +175,4 @@ class Controller:
 
     @staticmethod
     def _pi_w(a: AuxSubsystem, w: np.ndarray) -> np.ndarray:
-        g = a.internal_grid
-        if g.counts.size == 0:
-            return w
-        step = np.where(g.steps > 0, g.steps, 1.0)
-        t = np.clip(np.rint((w - g.starts) / step), 0, g.counts - 1)
-        return g.starts + np.where(g.steps > 0, g.steps * t, 0.0)
+        return a.internal_grid.quantize(w)

@@ -66,7 +66,7 @@ def worst_case_exit(abstraction: MDP, horizon: int, max_bytes: int = DEFAULT_BLO
     """Probability of reaching the sink within ``horizon`` steps, worst case over inputs.
 
     Solves ``v_0 = 0``, ``v_{t+1}(x) = max_{w, u} [P(sink | x, w, u) + Σ_x' P(x' | x, w, u) v_t(x')]``
-    (PAPER-GUIDE convention 8: the maximum over external and internal inputs
+    (convention 8: the maximum over external and internal inputs
     bounds the exit probability of every policy and every behaviour of the
     neighbours).
 
@@ -91,7 +91,7 @@ def robust_q_values(abstraction: MDP, v_ext: np.ndarray, max_bytes: int = DEFAUL
     """Q_min[x, u] = min_w Σ_x' P[x, w, u, x'] v_ext[x']: internal inputs as an adversary.
 
     The assume-guarantee step of the paper's decentralised synthesis (section
-    "Compositional Controller Synthesis", PAPER-GUIDE convention 9), on
+    "Compositional Controller Synthesis", convention 9), on
     :func:`q_values` (memory O(n_x · n_w · n_u) besides one block).
     ``w_mask`` (bool, n_w) restricts the adversary to some internal inputs (default: all).
     """

@@ -1,6 +1,6 @@
 """Uniform grids, representative points and quantization errors.
 
-PAPER-GUIDE convention 4: cells are uniform boxes and representative points
+convention 4: cells are uniform boxes and representative points
 are cell centres. The proofs only use ``||Pi(x) - x|| <= q`` (``eq:Pi_delta``,
 ``eq:Pi_mu``), so cfabs uses the tight radius q = half the cell diagonal by
 default; ``quantization="diameter"`` reproduces the paper's δ = cell diameter.
@@ -51,16 +51,23 @@ class BoxGrid:
         mesh = np.meshgrid(*axes, indexing="ij")
         return np.stack([m.ravel() for m in mesh], axis=1)
 
-    def index_of(self, x: np.ndarray) -> np.ndarray:
-        """Flat cell index of each point (rows of ``x``); -1 outside the grid.
+    def cells(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Per-coordinate cell index on the unbounded lattice of cells, and whether it lies in the grid.
 
-        Cells are half-open ``[lo, hi)`` except the last, which includes ``hi``.
+        The one cell-edge rule: cells are half-open ``[lo + k w, lo + (k + 1) w)`` except the
+        grid's last cell along each dimension, which includes ``hi`` (to 1e-12 relative).
         """
-        x = np.atleast_2d(np.asarray(x, dtype=float))
+        x = np.asarray(x, dtype=float)
         k = np.floor((x - self.lo) / self.widths).astype(np.int64)
-        at_top = np.isclose(x, self.hi, rtol=0.0, atol=1e-12 * np.maximum(1.0, np.abs(self.hi)))
+        at_top = np.abs(x - self.hi) <= 1e-12 * np.maximum(1.0, np.abs(self.hi))
         k = np.where(at_top & (k == self.counts), self.counts - 1, k)
-        inside = np.all((k >= 0) & (k < self.counts), axis=1)
+        return k, (k >= 0) & (k < self.counts)
+
+    def index_of(self, x: np.ndarray) -> np.ndarray:
+        """Flat cell index of each point (rows of ``x``); -1 outside the grid (cells as :meth:`cells`)."""
+        x = np.atleast_2d(np.asarray(x, dtype=float))
+        k, inside_axes = self.cells(x)
+        inside = np.all(inside_axes, axis=1)
         flat = np.ravel_multi_index(tuple(np.clip(k, 0, self.counts - 1).T), tuple(self.counts))
         return np.where(inside, flat, -1)
 
@@ -141,6 +148,26 @@ class InternalGrid:
         mesh = np.meshgrid(*[self.axis(d) for d in range(self.dim)], indexing="ij")
         return np.stack([m.ravel() for m in mesh], axis=1)
 
+    def quantize(self, w: np.ndarray, *, extend: bool = False) -> np.ndarray:
+        """The one ``Pi_w``: each coordinate of each row of ``w`` to a representative value.
+
+        ``extend=False`` (the finite abstraction): the nearest value of the grid, its index
+        clipped to the grid's range. ``extend=True`` (the unbounded extension the proofs use,
+        ``cfabs.simulate``): the nearest point of the same lattice with its error clipped to the
+        per-dimension bound ``errors`` (exact grids: a 1e-9 step rounding allowance), so
+        ``|Pi_w(w) - w| <= errors`` everywhere and points inside the range agree with the
+        finite grid.
+        """
+        w = np.asarray(w, dtype=float)
+        if not self.dim:
+            return w
+        safe = np.where(self.steps > 0, self.steps, 1.0)
+        t = np.where(self.steps > 0, np.rint((w - self.starts) / safe), 0.0)
+        if not extend:
+            return self.starts + self.steps * np.clip(t, 0, self.counts - 1)
+        allowance = np.maximum(self.errors, 1e-9 * self.steps)
+        return w + np.clip(self.starts + self.steps * t - w, -allowance, allowance)
+
     def error(self, quantization: Quantization = "radius") -> float:
         """β_i: bound on ``||Pi_w(w) - w||`` (0 for exact grids)."""
         if self.exact:
@@ -151,7 +178,7 @@ class InternalGrid:
 
 
 def internal_grid_from_width(W: np.ndarray, widths: np.ndarray) -> InternalGrid:
-    """Grid of width β covering W̃ (PAPER-GUIDE convention 3), centred on it."""
+    """Grid of width β covering W̃ (convention 3), centred on it."""
     g = covering_grid(W, widths)
     span = W[:, 1] - W[:, 0]
     errors = np.where(g.counts == 1, 0.5 * span, 0.5 * g.widths)
@@ -187,7 +214,7 @@ def _common_step(coeffs: np.ndarray, rtol: float = 1e-9, max_denominator: int = 
 
 
 def exact_internal_grid(G_rows: np.ndarray, state_grids: list[BoxGrid], max_points: int = 10**7) -> InternalGrid:
-    """Lattice that contains ``G_rows * X_hat`` (PAPER-GUIDE convention 5).
+    """Lattice that contains ``G_rows * X_hat`` (convention 5).
 
     For each internal-input dimension r, ``sum_j g_rj x_hat_j`` with
     ``x_hat_j = lo_j + (k_j + 1/2) δ_j`` lies on ``c_r + h_r δ Z`` when every

@@ -5,7 +5,7 @@ With Φ = Ā + D̄ G (block-diagonal Ā, D̄ of the subsystems) and Assumption
 
     x(k+M) = Φ^M x(k) + B̄ ν(k+M-1) + Σ_{n<M} Φ^n R̄ ς(k+M-1-n).
 
-PAPER-GUIDE convention 2: M = 1 keeps the original (A_i, B_i, D_i) and G.
+convention 2: M = 1 keeps the original (A_i, B_i, D_i) and G.
 M > 1 uses the absorbed form: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M with its
 diagonal blocks set to zero, B_i unchanged. Convention 1: subsystem i's
 aggregated noise is Gaussian with covariance Σ_i = Σ_{n<M} (Φ^n R̄)_i (Φ^n R̄)_iᵀ.
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from .errors import SpecError
+from .errors import LiftingError, SpecError, SpecIssue
 from .grid import (
     BoxGrid,
     ExactGridError,
@@ -185,7 +185,8 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
     if M > 1:
         bad = [i for i, s in enumerate(subs) if s.nonlinear is not None]
         if bad:
-            raise SpecError([spec.issue(spec.path_of(bad[0], "nonlinear"), f"nonlinear subsystems need M = 1, found M = {M}")], _src(spec))
+            raise LiftingError([spec.issue(spec.path_of(bad[0], "nonlinear"),
+                                           f"nonlinear subsystems need M = 1, found M = {M}")], _src(spec))
     ns = [s.n for s in subs]
     xo = np.concatenate([[0], np.cumsum(ns)]).astype(int)
     Abar = _blockdiag([s.A for s in subs], ns)
@@ -209,14 +210,7 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
         D_aux = [np.eye(n) for n in ns]
         ps = ns
     wo = np.concatenate([[0], np.cumsum(ps)]).astype(int)
-    # aggregated noise covariance, per subsystem (rows of Φ^n R̄)
-    covs = [np.zeros((n, n)) for n in ns]
-    T = Rbar
-    for _ in range(M):
-        for i in range(len(subs)):
-            rows = T[xo[i]:xo[i + 1]]
-            covs[i] += rows @ rows.T
-        T = Phi @ T
+    covs = _noise_covariances(Phi, Rbar, xo, M)
     W_aux = interval_image(G_aux, state_box(spec))
     state_grids = [box_grid(s.sets.state, s.grid.state) for s in subs]
     aux = []
@@ -224,25 +218,10 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
     for i, s in enumerate(subs):
         rows = slice(wo[i], wo[i + 1])
         W = W_aux[rows]
-        gint = s.grid.internal
-        if ps[i] == 0:
-            igrid = InternalGrid(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0), True)
-        elif gint is None:
-            issues.append(spec.issue(spec.path_of(i, "grid"), f"grid.internal is required: subsystem {s.name!r} has "
-                                                              f"{ps[i]} internal input(s) after lifting"))
+        igrid = _internal_grid(spec, i, ps[i], W, G_aux[rows], state_grids)
+        if isinstance(igrid, SpecIssue):
+            issues.append(igrid)
             continue
-        elif isinstance(gint, str):
-            try:
-                igrid = exact_internal_grid(G_aux[rows], state_grids)
-            except ExactGridError as exc:
-                issues.append(spec.issue(spec.path_of(i, "grid", "internal"), f"{s.name}: {exc}"))
-                continue
-        else:
-            if gint.size not in (1, ps[i]):
-                issues.append(spec.issue(spec.path_of(i, "grid", "internal"),
-                                         f"expected one width or {ps[i]} widths, found {gint.size}"))
-                continue
-            igrid = internal_grid_from_width(W, gint)
         if s.B is None:
             inputs = np.zeros((1, 0))
         elif isinstance(s.grid.input, InputPoints):
@@ -258,6 +237,38 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
         raise SpecError(issues, _src(spec))
     return LiftedNetwork(spec=spec, M=M, subsystems=aux, G_aux=G_aux, Phi=Phi, Bbar=Bbar, Rbar=Rbar,
                          state_offsets=xo, internal_offsets=wo)
+
+
+def _noise_covariances(Phi: np.ndarray, Rbar: np.ndarray, xo: np.ndarray, M: int) -> list[np.ndarray]:
+    """Σ_i = Σ_{n<M} (Φ^n R̄)_i (Φ^n R̄)_iᵀ: the aggregated noise covariance of each subsystem (convention 1)."""
+    covs = [np.zeros((xo[i + 1] - xo[i],) * 2) for i in range(len(xo) - 1)]
+    T = Rbar
+    for _ in range(M):
+        for i in range(len(covs)):
+            rows = T[xo[i]:xo[i + 1]]
+            covs[i] += rows @ rows.T
+        T = Phi @ T
+    return covs
+
+
+def _internal_grid(spec: Spec, i: int, p: int, W: np.ndarray, G_rows: np.ndarray,
+                   state_grids: list[BoxGrid]) -> InternalGrid | SpecIssue:
+    """Subsystem i's internal grid (convention 3 or 5), or the located problem."""
+    s = spec.subsystems[i]
+    gint = s.grid.internal
+    if p == 0:
+        return InternalGrid(np.zeros(0), np.zeros(0), np.zeros(0, dtype=np.int64), np.zeros(0), True)
+    if gint is None:
+        return spec.issue(spec.path_of(i, "grid"), f"grid.internal is required: subsystem {s.name!r} has "
+                                                   f"{p} internal input(s) after lifting")
+    if isinstance(gint, str):
+        try:
+            return exact_internal_grid(G_rows, state_grids)
+        except ExactGridError as exc:
+            return spec.issue(spec.path_of(i, "grid", "internal"), f"{s.name}: {exc}")
+    if gint.size not in (1, p):
+        return spec.issue(spec.path_of(i, "grid", "internal"), f"expected one width or {p} widths, found {gint.size}")
+    return internal_grid_from_width(W, gint)
 
 
 def _src(spec: Spec) -> str | None:

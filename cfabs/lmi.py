@@ -2,7 +2,7 @@
 
 * ``Eq_888a`` — local LMI of a linear auxiliary subsystem (Assumption ``As_1a``);
 * ``Eq_88a`` — local LMI of a slope-restricted nonlinear subsystem (``As_11a``),
-  after the loop transformation of PAPER-GUIDE convention 6;
+  after the loop transformation of convention 6;
 * ``Con_1a`` — the network (compositionality) LMI on ``X_cmp`` (``Def_3a``).
 
 Every condition has one of three outcomes (:class:`Outcome`), and always a

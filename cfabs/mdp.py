@@ -1,30 +1,9 @@
 """Transition-probability kernels of the finite MDPs (``algo:MC_app``, ``eq:trans_prob``, ``eq:abs_dyn``).
 
-For auxiliary subsystem i with representative points x̂, ν̂, ŵ (PAPER-GUIDE
-conventions 4-5) the abstract dynamics ``eq:abs_dyn`` are
-``x' = Ã x̂ [+ E φ(F x̂)] + B ν̂ + D̃ ŵ + ς̃``, ς̃ ~ N(0, Σ_i), and ``eq:trans_prob``
-gives ``T(x' | x̂, ν̂, ŵ) = P(x' ∈ cell(x'))``. Mass leaving the state set goes to
-one absorbing sink (convention 8), stored last, so every row sums to 1.
-
-With diagonal Σ_i a cell probability is a product over state dimensions of
-``Φ(z_hi) - Φ(z_lo)``, evaluated in the cancellation-free form
-``ndtr(-|z|)`` on the side of the mean away from the cell (see
-:func:`cell_mass`).
-
-Correlated Σ_i in two dimensions: :class:`CorrelatedPlan` conditions on the
-first coordinate and integrates the conditional 1-D masses by Gauss-Legendre
-quadrature with a deterministic (Bernstein-ellipse) error bound; more than two
-correlated dimensions are refused.
-
-Speed comes from translation invariance, without approximation. Along state
-dimension d the mean splits into three terms, one per index (x̂, ν̂, ŵ). When a
-term's values are ``v_min + integer * h`` with ``h = δ_d / Q`` (checked to a
-position residual below ``1e-13 σ_d``, recorded), every standardised cell edge
-``(e_k - μ) / σ`` of every row lies on one lattice ``z_t = (c + t h) / σ``, so
-each edge CDF is computed once and every probability is a gather
-``C[t0 + k Q]`` from the lattice of cell masses ``C``. Terms that are not on a
-lattice (e.g. the nonlinear ``E φ(F x̂)``) index separate lattices. A cost model
-picks which terms share the lattice (:func:`plan_axis`).
+Rows ``T(x' | x̂, ν̂, ŵ)`` with the sink last: products of cancellation-free 1-D Gaussian
+cell masses (diagonal noise), Gauss-Legendre quadrature with a Bernstein-ellipse error bound
+(correlated 2-D noise), and lattices of cell masses shared by every row where the mean
+terms are translation invariant. Derivations: ``docs/derivations.md`` §11.
 """
 
 from __future__ import annotations
@@ -387,7 +366,7 @@ class KernelPlan:
 
 
 def make_plan(aux, *, quad_tol: float | None = None) -> KernelPlan | CorrelatedPlan:
-    """The kernel plan of an auxiliary subsystem (``algo:MC_app`` step 3, ``eq:trans_prob``).
+    """The kernel plan of an auxiliary subsystem (``algo:MC_app`` line 5, ``eq:trans_prob``).
 
     Diagonal Σ: a :class:`KernelPlan` (products of 1-D masses on lattices).
     Correlated Σ in two dimensions: a :class:`CorrelatedPlan` (conditional

@@ -5,13 +5,40 @@ from __future__ import annotations
 import os
 import uuid
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from .bound import SweepRow
 from .errors import MissingDependencyError
 from .simulate import SimulationReport
-from .synthesize import SynthesisResult
+from .synthesize import PolicyGroup, SynthesisResult
+
+
+def _pyplot() -> Any:
+    """matplotlib's pyplot on the non-interactive Agg backend (the ``plot`` extra)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg", force=False)
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise MissingDependencyError("plotting needs matplotlib: pip install 'cfabs[plot]'") from None
+    return plt
+
+
+def _save(fig: Any, path: Path, **savefig: Any) -> Path:
+    """Write ``fig`` to ``path`` atomically (a hidden temporary sibling, then rename) and close it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.png")
+    try:
+        fig.savefig(tmp, **savefig)
+        os.replace(tmp, path)
+    finally:
+        _pyplot().close(fig)
+        if tmp.exists():
+            tmp.unlink()
+    return path
 
 
 def plot_policies(result: SynthesisResult, out_dir: str | Path) -> list[Path]:
@@ -23,93 +50,86 @@ def plot_policies(result: SynthesisResult, out_dir: str | Path) -> list[Path]:
 
     Raises
     ------
-    SynthesisError
+    MissingDependencyError
         matplotlib is not installed.
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
-        import matplotlib.pyplot as plt
-        from matplotlib.colors import BoundaryNorm, ListedColormap
-    except ImportError:
-        raise MissingDependencyError("plotting needs matplotlib: pip install 'cfabs[plot]'") from None
+    plt = _pyplot()
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     written = []
     for g in result.groups:
-        T, nx = g.policy.shape
-        m = g.inputs.shape[1]
         fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.2), constrained_layout=True)
-        one_d = g.states.shape[1] == 1
-        ys = g.states[:, 0] if one_d else np.arange(nx)
-        if m == 1:
-            img = g.inputs[g.policy, 0].T.astype(float)
-            label = "input ν̂"
-        else:
-            img = g.policy.T.astype(float)
-            label = "input index"
-        img = np.where(g.safe_mask[:, None], img, np.nan)
-        vals = np.unique(img[np.isfinite(img)])
-        norm = None
-        if 1 <= vals.size <= 10:
-            cmap = ListedColormap(plt.get_cmap("viridis")(np.linspace(0, 1, vals.size)))
-            mids = (vals[1:] + vals[:-1]) / 2
-            span = (vals[-1] - vals[0]) or 1.0
-            norm = BoundaryNorm(np.concatenate([[vals[0] - span], mids, [vals[-1] + span]]), vals.size)
-        else:
-            cmap = plt.get_cmap("viridis")
-        cmap = cmap.with_extremes(bad="#dddddd")
-        dy = (ys[1] - ys[0]) if nx > 1 else 1.0
-        extent = (-0.5, T - 0.5, ys[0] - dy / 2, ys[-1] + dy / 2)
-        im = ax0.imshow(img, origin="lower", aspect="auto", interpolation="nearest", cmap=cmap, norm=norm, extent=extent)
-        cb = fig.colorbar(im, ax=ax0)
-        cb.set_label(label)
-        if vals.size <= 10:
-            cb.set_ticks(vals)
-        ax0.set_xlabel("M-step j")
-        ax0.set_ylabel("abstract state x̂" if one_d else "abstract state index")
-        ax0.set_title("policy (grey: unsafe cells)")
-        steps = sorted({0, T // 2, T - 1})
-        floor = 1e-16
-        for t in steps:
-            ax1.semilogy(ys, np.maximum(1.0 - g.value[t], floor), label=f"j = {t}",
-                         drawstyle="steps-mid" if nx <= 60 else "default")
-        for name in g.members[:1]:
-            cell = result.subsystems[name].initial_cell
-            if cell >= 0:
-                ax1.axvline(ys[cell], color="k", lw=0.8, ls=":",
-                            label=f"initial state: V_0 = {result.subsystems[name].initial_value:.4g}")
-        ax1.set_ylim(floor / 2, 2.0)
-        ax1.set_xlabel("abstract state x̂" if one_d else "abstract state index")
-        ax1.set_ylabel("1 − V_j (worst-case violation probability)")
-        ax1.set_title(f"value V_j: safe at j..{T} (ε = {result.epsilon:g}, adversary {result.adversary})")
-        ax1.legend(loc="best", fontsize=8)
+        _policy_panel(fig, ax0, g)
+        _value_panel(ax1, g, result)
         names = g.members[0] + (f" … {g.members[-1]} (×{len(g.members)})" if len(g.members) > 1 else "")
         fig.suptitle(f"{result.spec.name}: {names}")
-        path = out / (Path(g.file).stem + ".png")
-        tmp = out / f".{path.name}.tmp-{uuid.uuid4().hex[:8]}.png"
-        try:
-            fig.savefig(tmp, dpi=110)
-            os.replace(tmp, path)
-        finally:
-            plt.close(fig)
-            if tmp.exists():
-                tmp.unlink()
-        written.append(path)
+        written.append(_save(fig, out / (Path(g.file).stem + ".png"), dpi=110))
     return written
+
+
+def _policy_panel(fig: Any, ax0: Any, g: PolicyGroup) -> None:
+    """Heatmap of the policy (state × M-step), unsafe cells grey, a discrete colour bar for few inputs."""
+    from matplotlib.colors import BoundaryNorm, ListedColormap
+
+    plt = _pyplot()
+    T, nx = g.policy.shape
+    one_d = g.states.shape[1] == 1
+    ys = g.states[:, 0] if one_d else np.arange(nx)
+    if g.inputs.shape[1] == 1:
+        img = g.inputs[g.policy, 0].T.astype(float)
+        label = "input ν̂"
+    else:
+        img = g.policy.T.astype(float)
+        label = "input index"
+    img = np.where(g.safe_mask[:, None], img, np.nan)
+    vals = np.unique(img[np.isfinite(img)])
+    norm = None
+    if 1 <= vals.size <= 10:
+        cmap = ListedColormap(plt.get_cmap("viridis")(np.linspace(0, 1, vals.size)))
+        mids = (vals[1:] + vals[:-1]) / 2
+        span = (vals[-1] - vals[0]) or 1.0
+        norm = BoundaryNorm(np.concatenate([[vals[0] - span], mids, [vals[-1] + span]]), vals.size)
+    else:
+        cmap = plt.get_cmap("viridis")
+    cmap = cmap.with_extremes(bad="#dddddd")
+    dy = (ys[1] - ys[0]) if nx > 1 else 1.0
+    extent = (-0.5, T - 0.5, ys[0] - dy / 2, ys[-1] + dy / 2)
+    im = ax0.imshow(img, origin="lower", aspect="auto", interpolation="nearest", cmap=cmap, norm=norm, extent=extent)
+    cb = fig.colorbar(im, ax=ax0)
+    cb.set_label(label)
+    if vals.size <= 10:
+        cb.set_ticks(vals)
+    ax0.set_xlabel("M-step j")
+    ax0.set_ylabel("abstract state x̂" if one_d else "abstract state index")
+    ax0.set_title("policy (grey: unsafe cells)")
+
+
+def _value_panel(ax1: Any, g: PolicyGroup, result: SynthesisResult) -> None:
+    """1 − V_j on a log scale for a few M-steps j, and the initial state."""
+    T, nx = g.policy.shape
+    one_d = g.states.shape[1] == 1
+    ys = g.states[:, 0] if one_d else np.arange(nx)
+    steps = sorted({0, T // 2, T - 1})
+    floor = 1e-16
+    for t in steps:
+        ax1.semilogy(ys, np.maximum(1.0 - g.value[t], floor), label=f"j = {t}",
+                     drawstyle="steps-mid" if nx <= 60 else "default")
+    for name in g.members[:1]:
+        cell = result.subsystems[name].initial_cell
+        if cell >= 0:
+            ax1.axvline(ys[cell], color="k", lw=0.8, ls=":",
+                        label=f"initial state: V_0 = {result.subsystems[name].initial_value:.4g}")
+    ax1.set_ylim(floor / 2, 2.0)
+    ax1.set_xlabel("abstract state x̂" if one_d else "abstract state index")
+    ax1.set_ylabel("1 − V_j (worst-case violation probability)")
+    ax1.set_title(f"value V_j: safe at j..{T} (ε = {result.epsilon:g}, adversary {result.adversary})")
+    ax1.legend(loc="best", fontsize=8)
 
 
 def plot_sweep(rows: list[SweepRow], path: str | Path, title: str = "") -> Path:
     """Draw the bound over (δ, ε) on a log colour scale (the paper's Figure 6); needs matplotlib."""
-    try:
-        import matplotlib
+    plt = _pyplot()
+    from matplotlib.colors import LogNorm
 
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-        from matplotlib.colors import LogNorm
-    except ImportError:
-        raise MissingDependencyError("plotting needs matplotlib: pip install 'cfabs[plot]'") from None
     deltas = sorted({r.delta for r in rows})
     epss = sorted({r.epsilon for r in rows})
     Z = np.full((len(epss), len(deltas)), np.nan)
@@ -137,13 +157,7 @@ def plot_sweep(rows: list[SweepRow], path: str | Path, title: str = "") -> Path:
         ax.minorticks_off()
     ax.set_xlabel("δ (state cell width)" if len(deltas) > 1 else "ε")
     ax.set_title(title)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    fig.savefig(tmp, dpi=120, bbox_inches="tight")
-    plt.close(fig)
-    tmp.replace(out)
-    return out
+    return _save(fig, Path(path), dpi=120, bbox_inches="tight")
 
 
 def plot_simulation(report: SimulationReport, path: str | Path, *, subsystems: int = 3) -> Path:
@@ -154,13 +168,7 @@ def plot_simulation(report: SimulationReport, path: str | Path, *, subsystems: i
     (x̂ continues on the unbounded lattice), the state set dotted. Last panel: box plots
     of ‖x(jM) − x̂(jM)‖ over all runs per M-step, ε, and the fraction of runs in the sink.
     """
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError:
-        raise MissingDependencyError("plotting needs matplotlib: pip install 'cfabs[plot]'") from None
+    plt = _pyplot()
     spec = report.spec
     offsets = np.concatenate([[0], np.cumsum([s.n for s in spec.subsystems])])
     shown = list(range(min(subsystems, spec.N)))
@@ -201,12 +209,4 @@ def plot_simulation(report: SimulationReport, path: str | Path, *, subsystems: i
     fig.suptitle(f"{spec.name}: violation frequency {v.frequency:.4g} (99% CI [{v.interval[0]:.3g}, {v.interval[1]:.3g}])",
                  fontsize=10)
     fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.with_name(out.name + ".tmp.png")
-    try:
-        fig.savefig(tmp, dpi=110)
-    finally:
-        plt.close(fig)
-    tmp.replace(out)
-    return out
+    return _save(fig, Path(path), dpi=110)

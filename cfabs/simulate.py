@@ -1,67 +1,9 @@
 """Monte-Carlo test of the guarantee: the concrete network and its abstraction, coupled as in the proofs.
 
-``Thm_1a`` (``Eq_25``) bounds P{sup_{0 ≤ j ≤ T_d} ‖x(jM) − x̂(jM)‖ ≥ ε}. This module
-runs both networks side by side, vectorised over runs, and counts how often
-they drift apart:
-
-* **Concrete network** — the original one-step dynamics of every subsystem
-  (``small: 1``), x(k+1) = Ā x + Ē φ(F̄ x) + B̄ ν(k) + D̄ w(k) + R̄ ς(k) with
-  w = G x (``interconnection constraint original``), ς(k) ~ N(0, I) i.i.d.
-  (PAPER-GUIDE convention 1), external inputs only at k = jM + M − 1
-  (``Asm: 1``), from the spec's initial state a.
-* **Abstract network** — every M steps, ``eq:abs_dyn``:
-  x̂_i' = Π_x(f̃_i(x̂_i, ν̂_i, ŵ_i, ς̃_i)) with the *lifted* subsystem
-  f̃_i = Ã_i x̂_i + B_i ν̂_i + D̃_i ŵ_i (+ E_i φ(F_i x̂_i), M = 1) + ς̃_i
-  (``Lemma1``, convention 2), ŵ = Π_w(Ĝ_a x̂), x̂(0) = Π_x(a). The aggregated
-  noise is built from the *same* one-step samples as the concrete run,
-  ς̃ = Σ_{n<M} Φ^n R̄ ς(jM + M − 1 − n) — the coupling used in the proofs.
-  When f̃_i leaves the state set X_i the abstract subsystem enters the sink
-  (convention 8); the run counts as a violation.
-* **Inputs** — ν̂ from synthesized policies (:func:`load_policies`), a fixed
-  input, or 0; the concrete input is the interface ``Eq_2555``,
-  ν_i(jM + M − 1) = K_i (x_i(jM) − x̂_i(jM)) + ν̂_i(jM). It is not clipped to U_i.
-
-Quantizers. Π_x maps a point to the centre of its cell (cells ``[lo, hi)``, the
-last one closed, as :meth:`cfabs.grid.BoxGrid.index_of`). Π_w maps each
-internal-input coordinate to the nearest representative value of subsystem
-i's internal grid (for ``exact`` grids Π_w is the identity up to rounding,
-convention 5). While every x̂_j lies in X_j, (Ĝ_a x̂)_i lies in W̃_i, inside the
-grid's range.
-
-One abstract process serves two purposes. It is run on the *unbounded*
-extension of the abstraction: the same cells continued beyond X_i, and Π_w
-continued as the nearest point of the same lattice with its error clipped to
-the grid's per-dimension error bound (so ‖Π_w(w) − w‖ ≤ β_i everywhere; a value
-outside the grid's range is therefore moved by at most β_i, not to the end
-point). Up to the first exit from the state sets it *is* the finite
-abstraction (the MDP's behaviour); the exit time is the MDP's sink time. The
-concrete input (``Eq_2555``) is driven by this process; policies read the action
-of the nearest cell of the grid once it has left.
-
-Events and what bounds them (each with a 99 % Clopper–Pearson interval):
-
-``violation``
-    the finite abstraction reaches the sink within T_d M-steps, or
-    ‖x(jM) − x̂(jM)‖ ≥ ε at some j ≤ T_d before that. Bounded by the
-    *combined bound* (theorem + exit mass + truncation, ``cfabs bound``).
-``distance``
-    sup_{j ≤ T_d} ‖x(jM) − x̂(jM)‖ ≥ ε for the unbounded extension. Bounded by
-    the theorem's bound alone: the unbounded extension satisfies every
-    hypothesis the proof of ``Thm_1a`` uses — the LMIs are global quadratic
-    inequalities and ‖Π_x(x) − x‖ ≤ q, ‖Π_w(w) − w‖ ≤ β hold everywhere.
-    It contains the event "distance ≥ ε before the sink".
-``sink``
-    the finite abstraction reaches the sink. Bounded by the exit mass (worst
-    case over representative inputs, union over subsystems).
-
-The verdict is ``VIOLATED`` when the lower end of some interval lies above
-its bound (each one-sided error ≤ 0.5 %), ``no guarantee`` when the
-certificates fail (frequencies are still reported), else ``consistent``.
-
-Runs are processed in batches of bounded memory (about ``max_batch_bytes``);
-nothing of size runs × n × n is allocated. Results are reproducible from
-``seed``: batches draw, in order, from one ``numpy.random.default_rng(seed)``,
-and the batch size depends only on the network and ``max_batch_bytes``.
+Both networks run side by side, vectorised over runs, with the abstraction's noise built
+from the concrete run's samples; three events (violation, distance, sink) are counted and
+compared with their bounds by 99 % Clopper–Pearson intervals. The coupling, the unbounded
+extension of the abstraction and why each bound applies: ``docs/derivations.md`` §8.
 """
 
 from __future__ import annotations
@@ -78,7 +20,8 @@ import scipy.sparse as sp
 from scipy.stats import beta as beta_dist
 
 from .bound import bound
-from .errors import CertificateError, SpecError, UsageError
+from .errors import CertificateError, InternalError, SpecError, UsageError
+from .grid import BoxGrid, InternalGrid
 from .lift import LiftedNetwork, lift
 from .nonlinear import phi_function
 from .spec import Spec, load_spec
@@ -236,10 +179,7 @@ class _Coupled:
     widths: np.ndarray
     counts: np.ndarray
     hi: np.ndarray
-    w_start: np.ndarray
-    w_step: np.ndarray
-    w_count: np.ndarray
-    w_err: np.ndarray
+    w_grid: InternalGrid
     xo: np.ndarray
     strides: np.ndarray
     r: int
@@ -286,11 +226,12 @@ class _Coupled:
             G_aux=_Op(net.G_aux), K=_Op(_block(Ks, ms, ns)),
             noise_maps=[_Op(m) for m in net.noise_maps()],
             lo=lo, widths=widths, counts=counts, hi=lo + widths * counts,
-            w_start=np.concatenate([g.starts for g in ig]).astype(float),
-            w_step=np.concatenate([g.steps for g in ig]).astype(float),
-            w_count=np.concatenate([g.counts for g in ig]).astype(np.int64),
-            # the grid's own error bound; exact lattices get a rounding allowance (Π_w(w) = the lattice point)
-            w_err=np.concatenate([np.maximum(g.errors, 1e-9 * g.steps) for g in ig]).astype(float),
+            # the network's internal grid: every subsystem's dimensions side by side (a product grid)
+            w_grid=InternalGrid(starts=np.concatenate([g.starts for g in ig]).astype(float),
+                                steps=np.concatenate([g.steps for g in ig]).astype(float),
+                                counts=np.concatenate([g.counts for g in ig]).astype(np.int64),
+                                errors=np.concatenate([g.errors for g in ig]).astype(float),
+                                exact=all(g.exact for g in ig)),
             xo=net.state_offsets.astype(np.int64), strides=strides,
             r=int(net.Rbar.shape[1]), m=int(net.Bbar.shape[1]),
         )
@@ -298,11 +239,7 @@ class _Coupled:
     # Π_x on the network: per coordinate (the state grids are products of axes)
     def cells(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per-coordinate cell index on the unbounded lattice and whether it lies in the grid."""
-        k = np.floor((y - self.lo) / self.widths).astype(np.int64)
-        at_top = np.abs(y - self.hi) <= 1e-12 * np.maximum(1.0, np.abs(self.hi))
-        k = np.where(at_top & (k == self.counts), self.counts - 1, k)
-        inside = (k >= 0) & (k < self.counts)
-        return k, inside
+        return BoxGrid(lo=self.lo, widths=self.widths, counts=self.counts).cells(y)
 
     def centres(self, k: np.ndarray) -> np.ndarray:
         return self.lo + (k + 0.5) * self.widths
@@ -312,11 +249,8 @@ class _Coupled:
         return np.add.reduceat(np.clip(k, 0, self.counts - 1) * self.strides, self.xo[:-1], axis=1)
 
     def quantize_w(self, w: np.ndarray) -> np.ndarray:
-        """Π_w: the nearest point of the internal lattice, its error clipped to the per-dimension bound."""
-        safe = np.where(self.w_step > 0, self.w_step, 1.0)
-        t = np.where(self.w_step > 0, np.rint((w - self.w_start) / safe), 0.0)
-        point = self.w_start + self.w_step * t
-        return w + np.clip(point - w, -self.w_err, self.w_err)
+        """Π_w of the unbounded extension (:meth:`cfabs.grid.InternalGrid.quantize` with ``extend``)."""
+        return self.w_grid.quantize(w, extend=True)
 
     def per_subsystem_any(self, mask: np.ndarray) -> np.ndarray:
         return np.logical_or.reduceat(mask, self.xo[:-1], axis=1)
@@ -585,7 +519,7 @@ def _check_policies(policies: Mapping[str, Policy], net: LiftedNetwork, T: int) 
 
 
 def _batch_size(cp: _Coupled, T: int, max_bytes: int) -> int:
-    p = int(cp.w_start.size)
+    p = cp.w_grid.dim
     per_run = 8 * (14 * cp.n + 3 * p + 2 * cp.M * cp.r + 4 * cp.m + 2 * len(cp.names)) + 4 * (T + 1) + 16
     return max(1, int(max_bytes) // per_run)
 
@@ -645,42 +579,9 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
     net = lift(s)
     cp = _Coupled.build(s, net)
     notes: list[str] = []
-    if policies is not None:
-        if isinstance(policies, Mapping):
-            pol = dict(policies)
-        else:
-            pol, manifest = load_policies(policies)
-            if manifest.get("spec_hash") not in (None, s.text_hash):
-                notes.append("the policies were synthesized for a spec with another hash (spec_hash differs)")
-        _check_policies(pol, net, T)
-        inputs = _Inputs(cp, "policies", policies=pol)
-        mode = "policies"
-    elif input is not None:
-        inputs = _Inputs(cp, "fixed", fixed=_fixed_input(input, net))
-        mode = "fixed"
-    else:
-        inputs = _Inputs(cp, "zero")
-        mode = "zero"
-    if mode != "policies" and cp.m:
-        nu = inputs.fixed if inputs.fixed is not None else np.zeros(cp.m)
-        off, odd = 0, []
-        for a in net.subsystems:
-            v = nu[off:off + a.m]
-            off += a.m
-            if a.m and not np.any(np.all(np.isclose(a.inputs, v[None, :], rtol=0, atol=1e-12), axis=1)):
-                odd.append(a.name)
-        if odd:
-            notes.append(f"ν̂ = {nu[:3].tolist()}{'...' if cp.m > 3 else ''} is not a representative input of "
-                         f"{', '.join(odd[:3])}{' ...' if len(odd) > 3 else ''}: the exit mass (worst case over "
-                         "representative inputs) does not strictly cover the sink event")
+    inputs, mode = _choose_inputs(s, net, cp, T, policies, input, notes)
     x0 = np.asarray(s.initial_state, dtype=float)
-    k0, inside0 = cp.cells(x0[None, :])
-    if not inside0.all():
-        i = int(np.searchsorted(cp.xo, int(np.argmin(inside0[0])), side="right") - 1)
-        a = net.subsystems[i]
-        raise SpecError([s.issue(("initial_state",), f"initial state {x0[cp.xo[i]:cp.xo[i + 1]].tolist()} of {a.name!r} "
-                                                     f"lies outside its state set {a.state_set.tolist()}")],
-                        str(s.source) if s.source is not None else None)
+    k0 = _initial_cells(s, net, cp, x0)
     theorem = combined = exit_total = None
     problem = None
     if compute_bound:
@@ -698,30 +599,72 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
     bs = min(runs, _batch_size(cp, T, max_batch_bytes))
     dists, steps = [], []
     sink_subs = np.zeros(len(cp.names), dtype=np.int64)
-    sx = sxh = None
+    samples: tuple[np.ndarray, np.ndarray] | None = None
     done = 0
     while done < runs:
         R = min(bs, runs - done)
-        out = _run_batch(cp, x0, k0[0], R, T, rng, inputs, n_samples if done == 0 else 0)
+        out = _run_batch(cp, x0, k0, R, T, rng, inputs, n_samples if done == 0 else 0)
         dists.append(out.distances)
         steps.append(out.sink_step)
         sink_subs += out.sink_subsystems
-        if done == 0:
-            sx, sxh = out.samples_x, out.samples_xh
+        if samples is None:
+            samples = (out.samples_x, out.samples_xh)
         done += R
-    assert sx is not None and sxh is not None
+    if samples is None:
+        raise InternalError("simulate ran no batch")
     sink_step = np.concatenate(steps)
     n_sunk = int(np.sum(sink_step <= T))
     if theorem is not None and combined is None and n_sunk:
         notes.append(f"{n_sunk / runs:.3g} of the runs entered the sink, which no bound here covers "
-                     "(no exit mass: give --mdps)")
+                     "(no exit mass: give the MDPs)")
     return SimulationReport(
         spec=s, epsilon=eps_, horizon=T, M=net.M, runs=runs, seed=seed, input_mode=mode,
         distances=np.concatenate(dists), sink_step=sink_step,
         sink_by_subsystem={nm: int(c) for nm, c in zip(cp.names, sink_subs)},
-        samples_x=sx, samples_xh=sxh, theorem_bound=theorem, combined_bound=combined, exit_mass=exit_total,
-        guarantee_problem=problem, seconds=time.perf_counter() - t0, batch_size=bs, notes=notes,
+        samples_x=samples[0], samples_xh=samples[1], theorem_bound=theorem, combined_bound=combined,
+        exit_mass=exit_total, guarantee_problem=problem, seconds=time.perf_counter() - t0, batch_size=bs, notes=notes,
     )
+
+
+def _choose_inputs(s: Spec, net: LiftedNetwork, cp: _Coupled, T: int,
+                   policies: str | Path | Mapping[str, Policy] | None, input: Any,
+                   notes: list[str]) -> tuple[_Inputs, str]:
+    """The abstract inputs ν̂ of the runs: policies, a fixed input, or zero (with a note when it is unrepresentative)."""
+    if policies is not None:
+        if isinstance(policies, Mapping):
+            pol = dict(policies)
+        else:
+            pol, manifest = load_policies(policies)
+            if manifest.get("spec_hash") not in (None, s.text_hash):
+                notes.append("the policies were synthesized for a spec with another hash (spec_hash differs)")
+        _check_policies(pol, net, T)
+        return _Inputs(cp, "policies", policies=pol), "policies"
+    inputs = _Inputs(cp, "fixed", fixed=_fixed_input(input, net)) if input is not None else _Inputs(cp, "zero")
+    if cp.m:
+        nu = inputs.fixed if inputs.fixed is not None else np.zeros(cp.m)
+        off, odd = 0, []
+        for a in net.subsystems:
+            v = nu[off:off + a.m]
+            off += a.m
+            if a.m and not np.any(np.all(np.isclose(a.inputs, v[None, :], rtol=0, atol=1e-12), axis=1)):
+                odd.append(a.name)
+        if odd:
+            notes.append(f"ν̂ = {nu[:3].tolist()}{'...' if cp.m > 3 else ''} is not a representative input of "
+                         f"{', '.join(odd[:3])}{' ...' if len(odd) > 3 else ''}: the exit mass (worst case over "
+                         "representative inputs) does not strictly cover the sink event")
+    return inputs, "fixed" if input is not None else "zero"
+
+
+def _initial_cells(s: Spec, net: LiftedNetwork, cp: _Coupled, x0: np.ndarray) -> np.ndarray:
+    """Per-coordinate cells of the initial state; an initial state outside a state set is a spec error."""
+    k0, inside0 = cp.cells(x0[None, :])
+    if not inside0.all():
+        i = int(np.searchsorted(cp.xo, int(np.argmin(inside0[0])), side="right") - 1)
+        a = net.subsystems[i]
+        raise SpecError([s.issue(("initial_state",), f"initial state {x0[cp.xo[i]:cp.xo[i + 1]].tolist()} of {a.name!r} "
+                                                     f"lies outside its state set {a.state_set.tolist()}")],
+                        str(s.source) if s.source is not None else None)
+    return np.asarray(k0[0])
 
 
 # ----------------------------------------------------------------------------- plot

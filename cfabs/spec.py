@@ -162,7 +162,7 @@ class InputPoints(_Model):
 
 
 class Grid(_Model):
-    """Cell widths (PAPER-GUIDE convention 4): δ for states, θ for inputs, β for internal inputs."""
+    """Cell widths (convention 4): δ for states, θ for inputs, β for internal inputs."""
 
     state: np.ndarray
     input: np.ndarray | InputPoints | None = None

@@ -1,63 +1,10 @@
-"""Decentralised safety synthesis on the subsystems' finite MDPs, and the refined controller.
+"""Decentralised safety synthesis on the subsystems' finite MDPs (``Eq_2555`` refines it).
 
-Section "Compositional Controller Synthesis" and the traffic case study of the
-paper synthesise, per abstract subsystem Σ̂_i, a policy keeping its state in a
-safe set for T_d M-steps, treating the internal input as an adversary inside
-W̃_i (assume-guarantee reasoning: the other subsystems keep their states in
-their sets), with a max-min dynamic programme (PAPER-GUIDE convention 9).
-cfabs does this directly on the MDPs of ``cfabs abstract``.
-
-Dynamic programme (per subsystem, finite horizon T, ``S`` the safe cells)::
-
-    V_T(x) = 1_S(x),   V(sink) = 0,
-    V_t(x) = 1_S(x) · max_u min_w Σ_x' P(x' | x, w, u) V_{t+1}(x'),   π_t(x) = argmax_u (first maximiser).
-
-``V_0(x̂)`` is the worst case, over every behaviour of the neighbours that keeps
-ŵ_i in the internal grid, of the probability that Σ̂_i stays in ``S`` at
-j = 0, …, T (``Asm: 1``: only times k = jM are observed).
-
-Adversary. ``adversary="full"`` (default) lets w range over W̃_i's whole grid (the
-paper's FAUST² set-up and the issue's reading). ``adversary="safe"`` uses the neighbours' *safety*
-guarantees: while every subsystem is in its safe cells, ŵ_i = Π_w((G_a x̂)_i)
-lies in the points reachable from the interval hull of (G_a)_i x̂ over safe
-x̂_j (:func:`safe_internal_boxes`, :func:`internal_mask`). Both give lower
-bounds below; "safe" is tighter.
-
-Network lower bound. Let A be the event that every abstract subsystem stays in
-its safe cells for j ≤ T, τ the first j at which some subsystem is unsafe.
-Each subsystem's next abstract noise ς̃_i(j) is independent of the past, so the
-neighbours act as a non-anticipating adversary; before τ, ŵ_i is one of the
-adversary's points. Hence P(τ ≤ T and i unsafe at τ) ≤ 1 − V_0^i(x̂_i(0)) and
-P(A) ≥ 1 − Σ_i (1 − V_0^i) (union bound, always valid). When the aggregated
-noises of different subsystems are independent (block-diagonal covariance
-Σ_n Φ^n R̄ (Φ^n R̄)ᵀ; e.g. M = 1), induction over j gives P(A) ≥ Π_i V_0^i:
-with W_j the network's probability of staying safe from j, for x̂(j) all safe
-the next states are independent across i, so
-W_j ≥ E[Π_i V_{j+1}^i(x̂_i')] = Π_i E[V_{j+1}^i(x̂_i')] ≥ Π_i V_j^i (and both sides
-vanish when some x̂_i(j) is unsafe).
-
-Guarantee for the concrete network (``Thm_1a``). Synthesise on the safe box
-shrunk by ε in every coordinate (‖x_i − x̂_i‖_∞ ≤ ‖x − x̂‖_2). Let D be the
-event that ‖x(jM) − x̂(jM)‖ ≥ ε for some j ≤ T before any abstract subsystem
-reaches the sink. On A ∩ Dᶜ every x̂_i(jM) is a cell centre in the shrunk box
-and ‖x_i(jM) − x̂_i(jM)‖ < ε, so x_i(jM) lies in the safe box: the concrete
-network is safe. P(D) ≤ the theorem's bound (``docs/derivations.md`` §4: up to
-the sink time the MDP coincides with the unbounded-lattice abstraction, for
-which ``Eq_25`` holds). Therefore
-
-    P(concrete network safe at every jM, j ≤ T) ≥ P(A) − P(D) ≥ network lower bound − bound(Eq_25),
-
-and a fortiori ≥ network lower bound − combined bound of ``cfabs bound``
-(the exit mass is already paid for inside the value: the sink is unsafe).
-Inputs are refined by the interface ``Eq_2555``,
-ν_i(jM + M − 1) = K_i (x_i(jM) − x̂_i(jM)) + ν̂_i(jM), zero at other times (``Asm: 1``).
-
-Soundness of the stored MDPs: a ``sparse`` cutoff moves mass into the sink,
-which can only lower the value (V ≥ 0 and V(sink) = 0), so the value stays a
-lower bound; a per-entry error bound e of the stored probabilities
-(``SubsystemMDP.error_bound``: lattice positions, quadrature, sharing) changes each
-step by at most (n_x + 1) e (V ∈ [0, 1]), so T (n_x + 1) e is subtracted from the
-reported values (``error_correction``).
+Per abstract subsystem a finite-horizon max-min safety programme (:func:`cfabs.dp.safety_dp`)
+with the internal input as an adversary (``adversary="full"``: all of W̃_i's grid;
+``"safe"``: what safe neighbours can produce), the network value as a product (independent
+noises) or union bound, and the concrete guarantee network value − bound(``Eq_25``).
+Derivations: ``docs/derivations.md`` §9.
 """
 
 from __future__ import annotations
@@ -73,7 +20,7 @@ from typing import Any
 import numpy as np
 
 from .bound import bound
-from .dp import DEFAULT_BLOCK_BYTES, DEFAULT_CACHE_BYTES, safety_dp
+from .dp import DEFAULT_BLOCK_BYTES, DEFAULT_CACHE_BYTES, MDP, safety_dp
 from .errors import CertificateError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .safety import internal_mask, parse_safe, safe_cells, safe_internal_boxes, shrink_box
@@ -308,7 +255,7 @@ def _initial_cell(lifted: LiftedNetwork, a: AuxSubsystem, x0: np.ndarray) -> int
     return int(a.state_grid.index_of(xi)[0])
 
 
-def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, Any], safe: Any, *,
+def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], safe: Any, *,
                horizon: int | None = None, epsilon: float | None = None, adversary: str = "full",
                guarantee: bool = True, max_bytes: int = DEFAULT_BLOCK_BYTES, cache_bytes: int = DEFAULT_CACHE_BYTES,
                progress: ProgressFn | None = None) -> SynthesisResult:
@@ -319,9 +266,9 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, Any], sa
     spec : Spec or path
     mdps : path or mapping
         A directory of ``cfabs abstract`` (any format; streamed from disk) or a mapping
-        name -> MDP (e.g. :func:`cfabs.abstract.build_abstraction`).
+        name -> MDP (e.g. :func:`cfabs.store.build_abstraction`).
     safe : str, path, sequence or mapping
-        See :func:`parse_safe`.
+        See :func:`cfabs.safety.parse_safe`.
     horizon : int, optional
         T in M-steps (default: the spec's ``horizon``).
     epsilon : float, optional
@@ -335,14 +282,10 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, Any], sa
         Compute the concrete guarantee (runs ``cfabs bound``: LMI checks and the exit-mass programme).
     progress : callable(done_steps, total_steps), optional
 
-    Returns
-    -------
-    SynthesisResult
-
     Raises
     ------
-    UsageError
-        Bad safe boxes, a shrunk box without any cell centre, MDPs of another spec.
+    InputError
+        Bad safe boxes or options (``UsageError``), MDPs of another spec (``DataError``).
     """
     t0 = time.perf_counter()
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
@@ -353,80 +296,16 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, Any], sa
     eps = spec.epsilon if epsilon is None else float(epsilon)
     if not (eps >= 0 and math.isfinite(eps)):
         raise UsageError(f"epsilon must be finite and ≥ 0, found {eps}", "epsilon")
-    boxes = parse_safe(safe, lifted)
-    fitted = open_mdps(mdps, lifted.subsystems, spec, lifted.M, same_spec=True)
-    ab, digest, source = fitted.mdps, fitted.manifest_sha256, fitted.source
-
     if adversary not in ADVERSARIES:
         raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
+    boxes = parse_safe(safe, lifted)
+    fitted = open_mdps(mdps, lifted.subsystems, spec, lifted.M, same_spec=True)
     notes: list[str] = []
-    masks: dict[str, np.ndarray] = {}
-    shrunk: dict[str, np.ndarray] = {}
-    for a in lifted.subsystems:
-        box = boxes[a.name]
-        sbox = shrink_box(box, eps)
-        if np.any(sbox[:, 0] > sbox[:, 1]):
-            raise UsageError(f"the safe box {box.tolist()} of {a.name!r} shrunk by ε = {eps:g} is empty; "
-                                      "enlarge it or pass a smaller --epsilon", "safe")
-        mask = safe_cells(a.state_grid, sbox)
-        if not mask.any():
-            raise UsageError(
-                f"no cell centre of {a.name!r} lies in its safe box {box.tolist()} shrunk by ε = {eps:g} "
-                f"(state set {a.state_set.tolist()}, cell width {a.state_grid.widths.tolist()}); enlarge the box, "
-                "refine grid.state or pass a smaller --epsilon", "safe")
-        masks[a.name], shrunk[a.name] = mask, sbox
-    wboxes = safe_internal_boxes(lifted, masks) if adversary == "safe" else None
-
-    # group identical subsystems with the same safe box and adversary: one programme, one file
-    keyed: dict[tuple, list[AuxSubsystem]] = {}
-    wmasks: dict[str, np.ndarray | None] = {}
-    for a in lifted.subsystems:
-        wm = None if wboxes is None else internal_mask(a, wboxes[a.name])
-        wmasks[a.name] = wm
-        k = (subsystem_key(a), boxes[a.name].tobytes(), None if wm is None else np.packbits(wm).tobytes())
-        keyed.setdefault(k, []).append(a)
-    outside = sorted({a.name for a in lifted.subsystems
-                      if np.any(np.isfinite(boxes[a.name]) & ((boxes[a.name] < a.state_set[:, :1])
-                                                             | (boxes[a.name] > a.state_set[:, 1:])))})
-    if outside:
-        notes.append(f"the safe box of {outside[:3]}{' …' if len(outside) > 3 else ''} reaches beyond the state set; "
-                     "leaving the state set (the sink) counts as unsafe")
-    total = T * len(keyed)
-    done = 0
-    if progress is not None:
-        progress(0, total)
-    groups: list[PolicyGroup] = []
-    subs: dict[str, SubsystemResult] = {}
-    x0 = spec.initial_state
-    shared_mdp: dict[str, Any] = {}
-    for gi, ((key, _, _), members) in enumerate(keyed.items()):
-        a = members[0]
-        mdp = ab[a.name]
-        shared_mdp.setdefault(key, mdp)
-
-        def step(k: int, base: int = done) -> None:
-            if progress is not None:
-                progress(base + k, total)
-
-        wm = wmasks[a.name]
-        policy, value = safety_dp(mdp, masks[a.name], T, internal_mask=wm, max_bytes=max_bytes,
-                                  cache_bytes=cache_bytes, progress=step)
-        done += T
-        corrs = {m.name: _error_correction(ab[m.name], T) for m in members}
-        groups.append(PolicyGroup(
-            key=key, members=[m.name for m in members], file=f"{gi:03d}-{_safe_name(a.name)}.npz", policy=policy,
-            value=value, inputs=np.asarray(a.inputs, dtype=float).reshape(a.inputs.shape[0], a.m),
-            states=a.state_grid.centres(), safe=boxes[a.name], safe_abstract=shrunk[a.name], safe_mask=masks[a.name],
-            shape=tuple(mdp.shape), internal_mask=np.ones(mdp.shape[1], dtype=bool) if wm is None else wm,
-            error_correction=max(corrs.values()), truncation=float(mdp.truncation)))
-        for m in members:
-            cell = _initial_cell(lifted, m, x0)
-            v = 0.0 if cell < 0 else float(value[0, cell])
-            if cell < 0:
-                notes.append(f"{m.name}: the initial state lies outside the state set; its value is 0")
-            subs[m.name] = SubsystemResult(name=m.name, group=gi, initial_cell=cell,
-                                           initial_value=max(0.0, v - corrs[m.name]))
-    subs = {a.name: subs[a.name] for a in lifted.subsystems}
+    masks, shrunk = _safe_masks(lifted, boxes, eps)
+    keyed, wmasks = _policy_classes(lifted, boxes, masks, adversary)
+    notes += _outside_note(lifted, boxes)
+    groups, subs = _solve(lifted, fitted.mdps, keyed, wmasks, masks, shrunk, boxes, T, max_bytes, cache_bytes,
+                          progress, notes)
     vals = np.array([r.initial_value for r in subs.values()])
     union = float(max(0.0, 1.0 - np.sum(1.0 - vals)))
     indep = noise_independent(lifted)
@@ -441,28 +320,122 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, Any], sa
         notes.append(f"values lowered by T·(n_x+1)·e ≤ {c:.3g} for the MDPs' per-entry error bound e")
     guar = None
     if guarantee and eps > 0:
-        mapping = {a.name: shared_mdp.get(subsystem_key(a), ab[a.name]) for a in lifted.subsystems}
-        try:
-            b = bound(spec, eps, T, mdps=mapping)
-        except (CertificateError, SpecError) as exc:
-            lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
-            notes.append("no concrete guarantee: " + "; ".join(lines[:6]) + (" …" if len(lines) > 6 else ""))
-        else:
-            guar = Guarantee(epsilon=eps, horizon=T, network_value=net_value, network_rule=rule,
-                             theorem_bound=b.bound, combined_bound=b.combined_bound,
-                             exit_mass=None if b.exit is None else b.exit.total)
-            if guar.vacuous:
-                notes.append(f"the concrete guarantee is vacuous: bound(Eq_25) = {b.bound:.3g} ≥ network value "
-                             f"{net_value:.3g}; refine the grids or increase ε (see `cfabs bound --sweep`)")
+        guar = _guarantee(spec, lifted, fitted.mdps, eps, T, net_value, rule, notes)
     elif guarantee:
         notes.append("no concrete guarantee with ε = 0 (the safe boxes were not shrunk)")
-    return SynthesisResult(spec=spec, lifted=lifted, horizon=T, epsilon=eps, adversary=adversary, safe=boxes, groups=groups, subsystems=subs,
-                           network_value=net_value, network_rule=rule, union_value=union, noise_independent=indep,
-                           guarantee=guar, notes=notes, mdp_manifest_hash=digest, mdp_source=source,
+    return SynthesisResult(spec=spec, lifted=lifted, horizon=T, epsilon=eps, adversary=adversary, safe=boxes,
+                           groups=groups, subsystems=subs, network_value=net_value, network_rule=rule, union_value=union,
+                           noise_independent=indep, guarantee=guar, notes=notes,
+                           mdp_manifest_hash=fitted.manifest_sha256, mdp_source=fitted.source,
                            seconds=time.perf_counter() - t0)
 
 
-def _error_correction(mdp: Any, T: int) -> float:
+def _safe_masks(lifted: LiftedNetwork, boxes: dict[str, np.ndarray],
+                eps: float) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """Per subsystem, the safe cells of its box shrunk by ε, and the shrunk box."""
+    masks: dict[str, np.ndarray] = {}
+    shrunk: dict[str, np.ndarray] = {}
+    for a in lifted.subsystems:
+        box = boxes[a.name]
+        sbox = shrink_box(box, eps)
+        if np.any(sbox[:, 0] > sbox[:, 1]):
+            raise UsageError(f"the safe box {box.tolist()} of {a.name!r} shrunk by ε = {eps:g} is empty; "
+                             "enlarge it or pass a smaller epsilon", "safe")
+        mask = safe_cells(a.state_grid, sbox)
+        if not mask.any():
+            raise UsageError(
+                f"no cell centre of {a.name!r} lies in its safe box {box.tolist()} shrunk by ε = {eps:g} "
+                f"(state set {a.state_set.tolist()}, cell width {a.state_grid.widths.tolist()}); enlarge the box, "
+                "refine grid.state or pass a smaller epsilon", "safe")
+        masks[a.name], shrunk[a.name] = mask, sbox
+    return masks, shrunk
+
+
+PolicyClassKey = tuple[str, bytes, bytes | None]
+
+
+def _policy_classes(lifted: LiftedNetwork, boxes: dict[str, np.ndarray], masks: dict[str, np.ndarray],
+                    adversary: str) -> tuple[dict[PolicyClassKey, list[AuxSubsystem]], dict[str, np.ndarray | None]]:
+    """Identical subsystems with the same safe box and adversary share one programme (and one file)."""
+    wboxes = safe_internal_boxes(lifted, masks) if adversary == "safe" else None
+    keyed: dict[PolicyClassKey, list[AuxSubsystem]] = {}
+    wmasks: dict[str, np.ndarray | None] = {}
+    for a in lifted.subsystems:
+        wm = None if wboxes is None else internal_mask(a, wboxes[a.name])
+        wmasks[a.name] = wm
+        k = (subsystem_key(a), boxes[a.name].tobytes(), None if wm is None else np.packbits(wm).tobytes())
+        keyed.setdefault(k, []).append(a)
+    return keyed, wmasks
+
+
+def _outside_note(lifted: LiftedNetwork, boxes: dict[str, np.ndarray]) -> list[str]:
+    outside = sorted({a.name for a in lifted.subsystems
+                      if np.any(np.isfinite(boxes[a.name]) & ((boxes[a.name] < a.state_set[:, :1])
+                                                             | (boxes[a.name] > a.state_set[:, 1:])))})
+    if not outside:
+        return []
+    return [f"the safe box of {outside[:3]}{' …' if len(outside) > 3 else ''} reaches beyond the state set; "
+            "leaving the state set (the sink) counts as unsafe"]
+
+
+def _solve(lifted: LiftedNetwork, ab: Mapping[str, MDP], keyed: dict[PolicyClassKey, list[AuxSubsystem]],
+           wmasks: dict[str, np.ndarray | None], masks: dict[str, np.ndarray], shrunk: dict[str, np.ndarray],
+           boxes: dict[str, np.ndarray], T: int, max_bytes: int, cache_bytes: int, progress: ProgressFn | None,
+           notes: list[str]) -> tuple[list[PolicyGroup], dict[str, SubsystemResult]]:
+    """One safety programme per policy class; the per-subsystem initial values (error-corrected)."""
+    total = T * len(keyed)
+    if progress is not None:
+        progress(0, total)
+    groups: list[PolicyGroup] = []
+    subs: dict[str, SubsystemResult] = {}
+    x0 = lifted.spec.initial_state
+    for gi, ((key, _, _), members) in enumerate(keyed.items()):
+        a = members[0]
+        mdp = ab[a.name]
+
+        def step(k: int, base: int = gi * T) -> None:
+            if progress is not None:
+                progress(base + k, total)
+
+        wm = wmasks[a.name]
+        policy, value = safety_dp(mdp, masks[a.name], T, internal_mask=wm, max_bytes=max_bytes,
+                                  cache_bytes=cache_bytes, progress=step)
+        corrs = {m.name: _error_correction(ab[m.name], T) for m in members}
+        groups.append(PolicyGroup(
+            key=key, members=[m.name for m in members], file=f"{gi:03d}-{_safe_name(a.name)}.npz", policy=policy,
+            value=value, inputs=np.asarray(a.inputs, dtype=float).reshape(a.inputs.shape[0], a.m),
+            states=a.state_grid.centres(), safe=boxes[a.name], safe_abstract=shrunk[a.name], safe_mask=masks[a.name],
+            shape=mdp.shape, internal_mask=np.ones(mdp.shape[1], dtype=bool) if wm is None else wm,
+            error_correction=max(corrs.values()), truncation=float(mdp.truncation)))
+        for m in members:
+            cell = _initial_cell(lifted, m, x0)
+            v = 0.0 if cell < 0 else float(value[0, cell])
+            if cell < 0:
+                notes.append(f"{m.name}: the initial state lies outside the state set; its value is 0")
+            subs[m.name] = SubsystemResult(name=m.name, group=gi, initial_cell=cell,
+                                           initial_value=max(0.0, v - corrs[m.name]))
+    return groups, {a.name: subs[a.name] for a in lifted.subsystems}
+
+
+def _guarantee(spec: Spec, lifted: LiftedNetwork, ab: Mapping[str, MDP], eps: float, T: int, net_value: float,
+               rule: str, notes: list[str]) -> Guarantee | None:
+    """P(concrete network safe) ≥ network value − bound(Eq_25), or None (with a note) when no bound holds."""
+    try:
+        b = bound(spec, eps, T, mdps={a.name: ab[a.name] for a in lifted.subsystems})
+    except (CertificateError, SpecError) as exc:
+        lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
+        notes.append("no concrete guarantee: " + "; ".join(lines[:6]) + (" …" if len(lines) > 6 else ""))
+        return None
+    guar = Guarantee(epsilon=eps, horizon=T, network_value=net_value, network_rule=rule,
+                     theorem_bound=b.bound, combined_bound=b.combined_bound,
+                     exit_mass=None if b.exit is None else b.exit.total)
+    if guar.vacuous:
+        notes.append(f"the concrete guarantee is vacuous: bound(Eq_25) = {b.bound:.3g} ≥ network value "
+                     f"{net_value:.3g}; refine the grids or increase ε (see `cfabs bound --sweep`)")
+    return guar
+
+
+def _error_correction(mdp: MDP, T: int) -> float:
     """T (n_x + 1) e for the per-entry error bound e of the stored probabilities (1 when unbounded)."""
     err = float(mdp.error_bound)
     c = T * int(mdp.shape[3]) * err if err > 0 else 0.0

@@ -340,7 +340,7 @@ class LazyPrism:
 def sink_reachability(mdp: SubsystemMDP, steps: int, *, maximize: bool = True, max_bytes: int = 2**27) -> np.ndarray:
     """P(reach the sink within ``steps``) from each state, worst (max) or best (min) over all (w, u) choices.
 
-    Finite-horizon value iteration on :meth:`SubsystemMDP.q_values` (PAPER-GUIDE
+    Finite-horizon value iteration on :meth:`SubsystemMDP.q_values` (docs/method.md
     convention 8). Returns shape (n_x,). The worst case is
     :func:`cfabs.dp.worst_case_exit`.
     """

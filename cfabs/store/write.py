@@ -9,6 +9,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -236,9 +237,10 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
 
 
 def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progress: ProgressFn | None,
-                direct_io: bool | None = None) -> dict:
+                direct_io: bool | None = None) -> dict[str, Any]:
+    """Compute every chunk of every group into directory ``d``; return the manifest."""
     lifted = plan.lifted
-    files, names, writers, tasks, fmts = [], [], [], [], []
+    files, names, writers, fmts = [], [], [], []
     top = fmt
     for gi, g in enumerate(plan.groups):
         fmt = storage_format(g.plan, top)
@@ -252,16 +254,7 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
                                           tuple(int(c) for c in g.aux.state_grid.counts)))
         else:
             writers.append(None)
-        nx, nw = g.plan.shape[:2]
-        step, wstep = g.est.chunk_rows, g.est.chunk_w or nw
-        if fmt == "lattice" and not any(a.x_outer for a in g.plan.axes):
-            step = nx
-        for xs in range(0, nx, step):
-            if wstep >= nw:
-                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=min(nx, xs + step)))
-                continue
-            for ws in range(0, nw, wstep):  # one x̂ row split over ŵ (rows stay in CSR / file order)
-                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=xs + 1, ws=ws, we=min(nw, ws + wstep)))
+    tasks = _tasks(plan, fmts)
     total = plan.entries
     done = 0
     fmt = top
@@ -297,11 +290,18 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
     for w in writers:
         if w is not None:
             w.close()
+    truncations = [w.truncation if w is not None and fmt == "sparse" else 0.0 for w in writers]
+    return _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
+
+
+def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: list[dict[str, Any]], fmts: list[str],
+              truncations: list[float], cutoff: float) -> dict[str, Any]:
+    """The ``manifest.json`` of a built directory: per subsystem its files, grids, errors and I/O mode."""
+    lifted = plan.lifted
     subs = []
     for gi, g in enumerate(plan.groups):
-        w = writers[gi]
         size = sum((d / n).stat().st_size for n in names[gi])
-        trunc = w.truncation if w is not None and fmt == "sparse" else 0.0
+        trunc = truncations[gi]
         for a in g.members:
             subs.append({
                 "name": a.name, "index": a.index, "group": g.key, "files": names[gi], "file": names[gi][0],
@@ -315,22 +315,39 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
                                   "counts": a.internal_grid.counts.tolist(), "exact": bool(a.internal_grid.exact)},
                 "inputs": a.inputs.tolist(), "input_dim": int(a.inputs.shape[1]),
                 "noise_cov": a.noise_cov.tolist(),
-                "truncation": trunc, "cutoff": cutoff if fmt == "sparse" else 0.0,
+                "truncation": trunc, "cutoff": cutoff,
                 "lattice_error_bound": g.plan.lattice_error_bound,
                 "quadrature_error_bound": g.plan.quadrature_error_bound,
                 "sharing_error_bound": g.sharing.get(a.name, 0.0),
                 "error_bound": g.error_bound(a),
                 "method": g.plan.method,
-                "init_states": init_cells(lifted, [a]) if fmt == "prism" else None,
+                "init_states": init_cells(lifted, [a]) if plan.format == "prism" else None,
                 "io": files[gi].get("io", "buffered"), "io_fallback": files[gi].get("io_fallback"),
             })
     spec = lifted.spec
     return {"cfabs_abstraction": 1, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
                                              "sha256": spec.text_hash},
-            "M": lifted.M, "format": fmt, "entries": plan.entries,
+            "M": lifted.M, "format": plan.format, "entries": plan.entries,
             "entries_all_subsystems": sum(len(g.members) * g.est.entries for g in plan.groups),
             "bytes": sum((d / n).stat().st_size for gn in names for n in gn),
             "monolithic": plan.monolithic(), "workers": plan.workers,
             "io": "direct" if subs and all(x["io"] == "direct" for x in subs) else "buffered",
             "io_fallback": next((x["io_fallback"] for x in subs if x["io_fallback"]), None),
             "subsystems": subs}
+
+
+def _tasks(plan: AbstractionPlan, fmts: list[str]) -> list[Task]:
+    """Chunks of every group: several whole x̂ rows, or one row split over ŵ (rows stay in file order)."""
+    tasks: list[Task] = []
+    for gi, g in enumerate(plan.groups):
+        nx, nw = g.plan.shape[:2]
+        step, wstep = g.est.chunk_rows, g.est.chunk_w or nw
+        if fmts[gi] == "lattice" and not any(a.x_outer for a in g.plan.axes):
+            step = nx
+        for xs in range(0, nx, step):
+            if wstep >= nw:
+                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=min(nx, xs + step)))
+                continue
+            for ws in range(0, nw, wstep):
+                tasks.append(Task(tid=len(tasks), group=gi, xs=xs, xe=xs + 1, ws=ws, we=min(nw, ws + wstep)))
+    return tasks
