@@ -17,7 +17,7 @@ import numpy as np
 from .grid import Quantization
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .lmi import DEFAULT_TOL, Outcome, alpha_coefficient, local_lmi, network_lmi, psi_coefficient
-from .spec import Spec
+from .spec import Spec, interval_image, state_box
 
 
 @dataclass(frozen=True)
@@ -172,7 +172,40 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     if needed and spec.mu_bar is None:
         problems.append("network.mu_bar is required because some internal grid has beta > 0 (Con111)")
     return CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
-                       well_posed=True, quantization=quantization, problems=problems)
+                       well_posed=well_posed(net, problems), quantization=quantization, problems=problems)
+
+
+def well_posed(net: LiftedNetwork, problems: list[str]) -> bool:
+    """Whether the interconnection is well posed and every internal grid covers what it must.
+
+    ``interconnection constraint original``: a declared W_i contains (G)_i ∏ X_j (interval
+    arithmetic, 1e-12 relative). Convention 3: every grid of width β covers W̃_i within its
+    per-dimension error bound, so ‖Π_w(w) − w‖ ≤ β_i on W̃_i (``eq:Pi_mu``); exact grids
+    (convention 5) contain (G_a)_i X̂ by construction. Failures are appended to ``problems``.
+    """
+    spec = net.spec
+    img = interval_image(spec.G, state_box(spec))
+    ok = True
+    off = 0
+    for s in spec.subsystems:
+        rows, off = img[off:off + s.p], off + s.p
+        W = s.sets.internal
+        tol = 1e-12 * max(1.0, float(np.abs(rows).max(initial=0.0)))
+        if W is not None and (np.any(rows[:, 0] < W[:, 0] - tol) or np.any(rows[:, 1] > W[:, 1] + tol)):
+            problems.append(f"{s.name}: (G)_i * prod X_j = {rows.tolist()} is not inside the declared W_i = {W.tolist()}")
+            ok = False
+    for a in net.subsystems:
+        g = a.internal_grid
+        if g.dim == 0 or g.exact:
+            continue
+        reach_lo = g.starts - g.errors
+        reach_hi = g.starts + g.steps * (g.counts - 1) + g.errors
+        tol = 1e-9 * np.maximum(1.0, np.abs(a.internal_set).max(axis=1))
+        if np.any(a.internal_set[:, 0] < reach_lo - tol) or np.any(a.internal_set[:, 1] > reach_hi + tol):
+            problems.append(f"{a.name}: the internal grid [{reach_lo.tolist()}, {reach_hi.tolist()}] (points ± error "
+                            f"bound) does not cover W̃ = {a.internal_set.tolist()}")
+            ok = False
+    return ok
 
 
 def _local_key(a: AuxSubsystem) -> bytes:

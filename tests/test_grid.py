@@ -240,3 +240,58 @@ def test_exact_lattice_step_is_the_gcd_of_the_coefficients():
     assert g.steps[0] == pytest.approx(0.25, rel=1e-12)  # gcd(2, 3) * δ
     assert image <= lattice
     assert min(lattice) == pytest.approx(min(image), abs=1e-12) and max(lattice) == pytest.approx(max(image), abs=1e-12)
+
+
+# ----------------------------------------------------------------------------- the one Π_w
+
+
+@settings(max_examples=200, deadline=None)
+@given(lo=st.floats(-5, 5), span=st.floats(0.05, 4), beta=st.floats(0.01, 1),
+       w=st.lists(st.floats(-20, 20), min_size=1, max_size=20))
+def test_pi_w_finite_and_extended_agree_inside_and_stay_within_the_error_bound(lo, span, beta, w):
+    """Π_w of a width grid (convention 3): inside W̃ both forms give the nearest grid value, within the
+    error bound; outside, the finite form is an end point and the extended one moves by at most the bound."""
+    g = internal_grid_from_width(np.array([[lo, lo + span]]), np.array([beta]))
+    pts = g.axis(0)
+    x = np.array(w)[:, None]
+    fin, ext = g.quantize(x), g.quantize(x, extend=True)
+    nearest = np.min(np.abs(pts[None, :] - x), axis=1)[:, None]  # brute force over the grid's values
+    inside = (x >= lo) & (x <= lo + span)
+    # both forms pick a nearest value inside W̃ (either one at a tie)
+    np.testing.assert_allclose(np.abs(fin - x)[inside], nearest[inside], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(np.abs(ext - x)[inside], nearest[inside], rtol=0, atol=1e-12)
+    assert np.all(np.abs(fin[inside] - x[inside]) <= g.errors[0] + 1e-12)
+    assert np.all(np.abs(ext - x) <= max(g.errors[0], 1e-9 * g.steps[0]) + 1e-12)
+    assert np.all(np.isin(np.round(fin, 9), np.round(pts, 9)))
+
+
+def test_pi_w_of_a_two_dimensional_grid_by_hand():
+    """Starts (0, 10), steps (1, 0.5), counts (3, 2): each coordinate rounds to its own axis; the finite form
+    clips the index to the grid, the extended form keeps the lattice point and clips the error (0.5, 0.25)."""
+    from cfabs.grid import InternalGrid
+
+    g = InternalGrid(starts=np.array([0.0, 10.0]), steps=np.array([1.0, 0.5]), counts=np.array([3, 2]),
+                     errors=np.array([0.5, 0.25]), exact=False)
+    w = np.array([[0.4, 10.2], [1.6, 10.3], [7.0, 9.0]])
+    np.testing.assert_array_equal(g.quantize(w), [[0.0, 10.0], [2.0, 10.5], [2.0, 10.0]])
+    np.testing.assert_allclose(g.quantize(w, extend=True), [[0.0, 10.0], [2.0, 10.5], [7.0, 9.0]], rtol=0, atol=1e-15)
+    off = np.array([[7.3, 9.1]])  # lattice points 7 and 9 are 0.3 and 0.1 away: within the bounds, kept
+    np.testing.assert_allclose(g.quantize(off, extend=True), [[7.0, 9.0]], rtol=0, atol=1e-15)
+
+
+def test_well_posedness_is_computed_not_assumed(traffic_spec):
+    """check reports a grid that does not cover W̃ (a grid shrunk by hand) as not well posed, with the subsystem."""
+    import dataclasses
+
+    from cfabs.check import well_posed
+    from cfabs.grid import InternalGrid
+
+    net = cfabs.lift(traffic_spec)
+    problems: list[str] = []
+    assert well_posed(net, problems) and problems == []
+    a = net.subsystems[0]
+    g = internal_grid_from_width(a.internal_set, np.array([0.05]))
+    short = InternalGrid(starts=g.starts, steps=g.steps, counts=g.counts - 2, errors=g.errors, exact=False)
+    bad = dataclasses.replace(net, subsystems=[dataclasses.replace(a, internal_grid=short)] + net.subsystems[1:])
+    assert not well_posed(bad, problems)
+    assert len(problems) == 1 and problems[0].startswith(f"{a.name}: the internal grid")
