@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # A variant of case study 1 that is NOT in the paper: the same four subsystems and
 # coupling, but noise gain 0.05 instead of 1 and state sets [-1, 1] centred on the
 # equilibrium. With the paper's unit noise and X_i = [0, 0.5] every abstract subsystem

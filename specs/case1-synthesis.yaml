@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # Case study 1 set up as in the paper's "Compositional Controller Synthesis": X_i = W_i = [-2, 2],
 # U_i = [0, 1] (s3, s4), delta = 0.005, beta = 0.01, theta = 0.01, noise standard deviations 0.1 (s1, s2)
 # and 0.6 (s3, s4), initial state (-0.35, -0.285, -1.705, -1.745), safe set [-2, 1.5] for

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # Case study 1 of Lavaei, Soudjani, Zamani (2020): four linear subsystems, the
 # first two unstabilizable, lifted with M = 2. Certificates as printed in the
 # paper (section "Network with Unstabilizable Subsystems").

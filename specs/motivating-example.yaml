@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # The motivating example (Example "Motivation Example") of Lavaei, Soudjani,
 # Zamani (2020): subsystem 1 is unstable, the 2-step auxiliary subsystems are
 # stable. The paper gives no sets, grids or certificates: the sets and grids

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # Nonlinear fully interconnected network of Lavaei, Soudjani, Zamani (2020):
 # 500 subsystems x+ = x + 0.1 sin(0.1 x) + u + w + noise, w = -tau L x with L
 # the Laplacian of the complete graph and tau = 0.4 / (n - 1).

@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # Road traffic ring of Lavaei, Soudjani, Zamani (2020) on a coarse grid, for `cfabs synthesize`
 # (the paper keeps every cell's density below 20 vehicles). Dynamics, sets, inputs, noise and the
 # certificate are those of specs/traffic-ring-50.yaml:

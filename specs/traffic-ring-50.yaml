@@ -1,3 +1,4 @@
+# yaml-language-server: $schema=../docs/schema/spec-v1.json
 # Road traffic network of Lavaei, Soudjani, Zamani (2020): a circular ring of
 # 50 cells of 500 m, flow speed 100 km/h, sampling time 6.48 s, exit ratio
 # q = 0.25, 6 vehicles per green light, noise gain 0.83.

@@ -1,4 +1,4 @@
-"""``cfabs check SPEC... [--json] [--tol T]``: verify every condition of each spec."""
+"""``cfabs check SPEC... [--json | --format text|github|json] [--junit FILE] [--tol T]``: verify every condition of each spec."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ from typing import Annotated
 import typer
 from rich.table import Table
 
+from .. import ci_report
 from ..check import CheckReport, check
 from ..errors import SpecError
 from ..grid import Quantization
@@ -22,6 +23,10 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per spec (a list for several).")] = False,
     tol: Annotated[float, typer.Option("--tol", min=0.0, help="Relative tolerance of the margins.")] = DEFAULT_TOL,
     quantization: Annotated[str, typer.Option("--quantization", help="radius (tight, default) or diameter (the paper's).")] = "radius",
+    fmt: Annotated[str, typer.Option("--format", help="text (tables, default), github (GitHub Actions ::error/::warning "
+                                     "annotations) or json (as --json).")] = "text",
+    junit: Annotated[Path | None, typer.Option("--junit", help="Also write a JUnit XML report to FILE (atomically).",
+                                               show_default=False)] = None,
 ) -> None:
     """Validate specs and verify every condition of the method.
 
@@ -30,8 +35,14 @@ def run(
     """
     if quantization not in ("radius", "diameter"):
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
+    if fmt not in ("text", "github", "json"):
+        raise typer.BadParameter(f"expected text, github or json, found {fmt!r}", param_hint="--format")
+    if json_out and fmt not in ("text", "json"):
+        raise typer.BadParameter(f"--json prints JSON; it cannot be combined with --format {fmt}", param_hint="--json")
+    fmt = "json" if json_out else fmt
     q: Quantization = quantization  # type: ignore[assignment]
     results: list[dict] = []
+    ci: list[ci_report.SpecResult] = []
     code = 0
     console = stdout_console()
     for path in specs:
@@ -41,7 +52,9 @@ def run(
                 msg = "M is \"auto\": no M has been chosen yet; run `cfabs certify` to choose M and the certificates"
                 print(f"{path}: {msg}", file=sys.stderr)
                 results.append({"spec": str(path), "name": spec.name, "verdict": "fail", "M": "auto", "problems": [msg]})
+                ci.append(ci_report.from_unchosen_m(spec, path, msg))
                 code = max(code, 1)
+                _emit_github(fmt, ci[-1])
                 continue
             report = check(spec, tol=tol, quantization=q)
         except SpecError as exc:
@@ -49,17 +62,33 @@ def run(
             results.append({"spec": str(path), "verdict": "invalid",
                             "errors": [{"path": i.path, "line": i.line, "column": i.column, "message": i.message}
                                        for i in exc.issues]})
+            ci.append(ci_report.from_spec_error(exc, path))
             code = 2
+            _emit_github(fmt, ci[-1])
             continue
         if not report.passed:
             code = max(code, 1)
-        if json_out:
+        ci.append(ci_report.from_report(report, path))
+        if fmt == "json":
             results.append(report.to_dict())
+        elif fmt == "github":
+            _emit_github(fmt, ci[-1])
         else:
             render(report, console)
-    if json_out:
+    if fmt == "json":
         print_json(results[0] if len(results) == 1 else results)
+    if junit is not None:
+        ci_report.write_junit(junit, ci)
     raise typer.Exit(code)
+
+
+def _emit_github(fmt: str, result: ci_report.SpecResult) -> None:
+    """One plain verdict line per spec, then its workflow commands (GitHub shows those as annotations)."""
+    if fmt != "github":
+        return
+    print(f"{result.file}: {result.verdict}")
+    for line in ci_report.github_commands(result):
+        print(line)
 
 
 def render(report: CheckReport, console) -> None:

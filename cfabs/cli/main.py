@@ -23,6 +23,7 @@ from . import bound as bound_cmd
 from . import certify as certify_cmd
 from . import check as check_cmd
 from . import lift as lift_cmd
+from . import schema as schema_cmd
 from . import simulate as simulate_cmd
 from . import synthesize as synthesize_cmd
 
@@ -65,6 +66,7 @@ app.command("abstract")(guarded(abstract_cmd.run))
 app.command("bound")(guarded(bound_cmd.run))
 app.command("simulate")(guarded(simulate_cmd.run))
 app.command("synthesize")(guarded(synthesize_cmd.run))
+app.command("schema")(guarded(schema_cmd.run))
 
 
 def main() -> None:

@@ -1,0 +1,105 @@
+"""JSON Schema (draft 2020-12) of spec version 1, generated from the pydantic models (``cfabs schema``).
+
+The models parse numbers and lists into numpy arrays with "before" validators, so their fields are typed
+``np.ndarray``; :class:`SpecJsonSchema` describes such a field by what its validator accepts as written in
+YAML (a matrix, a box or cell widths: :data:`YAML_FORMS`), recognised by the parser the validator calls.
+The coupling matrix (typed ``Any``: four written forms) gets :data:`COUPLING_G`. Everything else comes
+from the models as they are (``extra="forbid"`` gives ``additionalProperties: false``).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+from pydantic.json_schema import GenerateJsonSchema, JsonSchemaValue
+from pydantic_core import core_schema
+
+from .spec import SpecModel
+
+DIALECT = "https://json-schema.org/draft/2020-12/schema"
+SCHEMA_ID = "https://cfabs.invalid/schema/spec-v1.json"  # an identifier, not a download location
+
+_NUMBER: JsonSchemaValue = {"type": "number"}
+_ROW: JsonSchemaValue = {"type": "array", "items": _NUMBER, "minItems": 1}
+
+#: The YAML forms accepted by each parser of :mod:`cfabs.spec` (by the parser's name).
+YAML_FORMS: dict[str, JsonSchemaValue] = {
+    "parse_matrix": {
+        "description": "A matrix: a number (a 1x1 matrix) or a non-empty list of equally long rows of numbers.",
+        "anyOf": [_NUMBER, {"type": "array", "items": _ROW, "minItems": 1}],
+    },
+    "parse_box": {
+        "description": "A box: one [lo, hi] pair of finite numbers with lo < hi per dimension.",
+        "type": "array", "minItems": 1,
+        "items": {"type": "array", "prefixItems": [_NUMBER, _NUMBER], "minItems": 2, "maxItems": 2},
+    },
+    "parse_widths": {
+        "description": "Positive cell widths: a number (the same width in every dimension) or one number per dimension.",
+        "anyOf": [{"type": "number", "exclusiveMinimum": 0},
+                  {"type": "array", "items": {"type": "number", "exclusiveMinimum": 0}, "minItems": 1}],
+    },
+}
+
+#: ``coupling.G``: a dense matrix, a file, a ring or a graph Laplacian (``cfabs.spec.Coupling``).
+COUPLING_G: JsonSchemaValue = {
+    "description": "w = G x: a dense (sum p_i) x (sum n_i) matrix, {file: path} (.mtx/.npy/.csv, relative to the "
+                   "spec), {ring: {gain: g}} or {laplacian: {graph: complete|cycle|path|star, tau: t}} (G = -tau L).",
+    "anyOf": [
+        *YAML_FORMS["parse_matrix"]["anyOf"],
+        {"type": "object", "properties": {"file": {"type": "string"}}, "required": ["file"],
+         "additionalProperties": False},
+        {"type": "object", "required": ["ring"], "additionalProperties": False,
+         "properties": {"ring": {"type": "object", "properties": {"gain": _NUMBER}, "additionalProperties": False}}},
+        {"type": "object", "required": ["laplacian"], "additionalProperties": False,
+         "properties": {"laplacian": {
+             "type": "object", "required": ["graph", "tau"], "additionalProperties": False,
+             "properties": {"graph": {"enum": ["complete", "cycle", "path", "star"]}, "tau": _NUMBER}}}},
+    ],
+}
+
+
+class SpecJsonSchema(GenerateJsonSchema):
+    """Pydantic's generator, with ``np.ndarray`` fields described by the YAML their validator parses."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._parser: str | None = None  # the parser of the "before" validator being walked
+
+    def function_before_schema(self, schema: core_schema.BeforeValidatorFunctionSchema) -> JsonSchemaValue:
+        fn = schema["function"]["function"]
+        code = getattr(getattr(fn, "__func__", fn), "__code__", None)
+        names = set(code.co_names) if code is not None else set()
+        outer, self._parser = self._parser, next((p for p in YAML_FORMS if p in names), self._parser)
+        try:
+            return super().function_before_schema(schema)
+        finally:
+            self._parser = outer
+
+    def is_instance_schema(self, schema: core_schema.IsInstanceSchema) -> JsonSchemaValue:
+        if schema["cls"] is np.ndarray:
+            if self._parser is None:
+                raise TypeError("an np.ndarray field without a known parser: add its YAML form to cfabs.schema.YAML_FORMS")
+            return json.loads(json.dumps(YAML_FORMS[self._parser]))  # a copy: callers add titles
+        return super().is_instance_schema(schema)
+
+    def model_schema(self, schema: core_schema.ModelSchema) -> JsonSchemaValue:
+        out = super().model_schema(schema)
+        coupling = SpecModel.model_fields["coupling"].annotation
+        if schema["cls"] is coupling and "G" in out.get("properties", {}):
+            out["properties"]["G"] = {"title": out["properties"]["G"].get("title", "G"), **COUPLING_G}
+        return out
+
+
+def spec_schema() -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of spec version 1, as a dict."""
+    body = SpecModel.model_json_schema(schema_generator=SpecJsonSchema, mode="validation")
+    head = {"$schema": DIALECT, "$id": SCHEMA_ID}
+    body.setdefault("description", "A cfabs network spec, version 1 (see README: The spec format).")
+    return {**head, **body}
+
+
+def spec_schema_text() -> str:
+    """:func:`spec_schema` as the text ``cfabs schema`` prints (and docs/schema/spec-v1.json holds)."""
+    return json.dumps(spec_schema(), indent=2, ensure_ascii=False) + "\n"
