@@ -1,0 +1,135 @@
+"""``cfabs schema``: the JSON Schema of spec v1 describes the YAML users write, and agrees with ``cfabs check``."""
+
+from __future__ import annotations
+
+import copy
+import json
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from jsonschema import Draft202012Validator
+from typer.testing import CliRunner
+
+from cfabs.cli import app
+from cfabs.schema import spec_schema
+
+REPO = Path(__file__).resolve().parents[1]
+SPECS = sorted((REPO / "specs").glob("*.yaml"))
+SHIPPED = REPO / "docs" / "schema" / "spec-v1.json"
+CASE1 = REPO / "specs" / "case1-unstabilizable.yaml"
+
+
+@pytest.fixture(scope="module")
+def validator() -> Draft202012Validator:
+    schema = spec_schema()
+    Draft202012Validator.check_schema(schema)  # a well-formed draft 2020-12 schema
+    return Draft202012Validator(schema)
+
+
+def test_cli_prints_a_2020_12_schema():
+    res = CliRunner().invoke(app, ["schema"], catch_exceptions=False)
+    assert res.exit_code == 0
+    schema = json.loads(res.stdout)
+    assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
+    assert schema["additionalProperties"] is False
+    assert {"version", "name", "M", "subsystems", "coupling"} <= set(schema["required"])
+
+
+def test_shipped_schema_file_is_fresh():
+    """docs/schema/spec-v1.json is exactly what `cfabs schema` prints (regenerate: cfabs schema --out ...)."""
+    res = CliRunner().invoke(app, ["schema"], catch_exceptions=False)
+    assert SHIPPED.read_text(encoding="utf-8") == res.stdout
+
+
+def test_schema_out_writes_the_same_text(tmp_path):
+    out = tmp_path / "sub" / "s.json"
+    res = CliRunner().invoke(app, ["schema", "--out", str(out)], catch_exceptions=False)
+    assert res.exit_code == 0 and res.stdout == ""
+    assert out.read_text(encoding="utf-8") == SHIPPED.read_text(encoding="utf-8")
+    assert [p.name for p in out.parent.iterdir()] == ["s.json"]  # no temporary file left
+
+
+@pytest.mark.parametrize("path", SPECS, ids=lambda p: p.name)
+def test_every_shipped_spec_validates_and_names_the_schema(path, validator):
+    text = path.read_text(encoding="utf-8")
+    first = text.splitlines()[0]
+    assert first.startswith("# yaml-language-server: $schema=")
+    target = (path.parent / first.split("$schema=", 1)[1].strip()).resolve()
+    assert target == SHIPPED.resolve()
+    errors = [f"{list(e.absolute_path)}: {e.message}" for e in validator.iter_errors(yaml.safe_load(text))]
+    assert errors == []
+
+
+def test_matrix_fields_accept_the_written_forms(validator):
+    """np.ndarray fields are described by their YAML forms: a bare number and lists of rows are matrices."""
+    base = yaml.safe_load(CASE1.read_text())
+    for value, ok in ((0.5, True), ([[0.5, 1]], True), ([0.5], False), ("0.5", False), ([[]], False)):
+        data = copy.deepcopy(base)
+        data["subsystems"][0]["A"] = value
+        assert validator.is_valid(data) is ok, value
+    for value, ok in (([[0, 1]], True), ([[0, 1, 2]], False), ([0, 1], False)):
+        data = copy.deepcopy(base)
+        data["subsystems"][0]["sets"]["state"] = value
+        assert validator.is_valid(data) is ok, value
+    for value, ok in ((0.01, True), ([0.01], True), (-0.01, False), ("exact", True), ("exactly", False)):
+        data = copy.deepcopy(base)
+        data["subsystems"][0]["grid"]["internal"] = value
+        assert validator.is_valid(data) is ok, value
+
+
+def _drop(*path: Any):
+    def mod(d: dict) -> None:
+        for p in path[:-1]:
+            d = d[p]
+        del d[path[-1]]
+    return mod
+
+
+def _set(value: Any, *path: Any):
+    def mod(d: dict) -> None:
+        for p in path[:-1]:
+            d = d[p]
+        d[path[-1]] = value
+    return mod
+
+
+MUTATIONS = {
+    "unknown top-level key": _set(3, "horizn"),
+    "unknown subsystem key": _set([[1.0]], "subsystems", 0, "Bx"),
+    "unknown certificate key": _set(0.5, "subsystems", 0, "certificate", "kappa"),
+    "unknown coupling form": _set({"rnig": {"gain": 1.0}}, "coupling", "G"),
+    "matrix as a string": _set("0.9", "subsystems", 0, "A"),
+    "horizon as a string": _set("seven", "horizon"),
+    "box as a number": _set(0.5, "subsystems", 1, "sets", "state"),
+    "negative width": _set(-0.004, "subsystems", 2, "grid", "state"),
+    "version 2": _set(2, "version"),
+    "M as a word": _set("two", "M"),
+    "missing coupling": _drop("coupling"),
+    "missing D": _drop("subsystems", 0, "D"),
+    "missing certificate X22": _drop("subsystems", 3, "certificate", "X22"),
+    "subsystems empty": _set([], "subsystems"),
+}
+
+
+@pytest.mark.parametrize("name", list(MUTATIONS))
+def test_mutation_rejected_by_schema_is_rejected_by_check(name, validator, tmp_path):
+    data = yaml.safe_load(CASE1.read_text())
+    assert validator.is_valid(data)
+    MUTATIONS[name](data)
+    assert not validator.is_valid(data), f"the schema accepts {name}"
+    path = tmp_path / "mutated.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    res = CliRunner().invoke(app, ["check", str(path)], catch_exceptions=False)
+    assert res.exit_code == 2, (name, res.stdout, res.stderr)
+    assert "mutated.yaml" in res.stderr
+
+
+def test_unmutated_dump_passes_both(validator, tmp_path):
+    """The control: the same round trip without a mutation is valid for both (check exits 1: conditions fail)."""
+    data = yaml.safe_load(CASE1.read_text())
+    path = tmp_path / "same.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    assert validator.is_valid(data)
+    assert CliRunner().invoke(app, ["check", str(path)], catch_exceptions=False).exit_code == 1
