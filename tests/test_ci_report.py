@@ -7,11 +7,16 @@ margins with ``--json``'s.
 from __future__ import annotations
 
 import json
+import os
 import re
+import shutil
+import subprocess
+import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
+import yaml
 from conftest import node_position
 from typer.testing import CliRunner
 
@@ -230,3 +235,25 @@ def test_json_with_format_github_is_a_usage_error():
     assert res.exit_code == 2
     res = CliRunner().invoke(app, ["check", TRAFFIC, "--format", "gitlab"], catch_exceptions=False)
     assert res.exit_code == 2
+
+
+def test_example_workflow_check_step_runs(tmp_path):
+    """docs/ci/github-actions.yml: its check step, run by bash in a repository with specs, writes the report it uploads."""
+    wf = yaml.safe_load((SPECS.parent / "docs" / "ci" / "github-actions.yml").read_text())
+    steps = wf["jobs"]["check-specs"]["steps"]
+    assert any(s.get("uses", "").startswith("actions/checkout@") for s in steps)
+    assert any("pip install" in s.get("run", "") for s in steps)
+    (check_step,) = [s for s in steps if s.get("name") == "Check every spec"]
+    (upload,) = [s for s in steps if s.get("uses", "").startswith("actions/upload-artifact@")]
+    assert upload["if"] == "always()"
+    (tmp_path / "specs" / "sub").mkdir(parents=True)
+    shutil.copy(TRAFFIC, tmp_path / "specs" / "ring.yaml")
+    shutil.copy(CASE1, tmp_path / "specs" / "sub" / "case1.yml")
+    env = {**os.environ, "PATH": f"{Path(sys.executable).parent}{os.pathsep}{os.environ.get('PATH', '')}"}
+    res = subprocess.run(["bash", "-e", "-c", check_step["run"]], cwd=tmp_path, env=env, capture_output=True,
+                         text=True, timeout=120)
+    assert res.returncode == 1, res.stderr  # case study 1's printed certificates fail
+    cmds = [parse_command(x) for x in res.stdout.splitlines() if x.startswith("::")]
+    assert {c["props"]["file"] for c in cmds} == {"specs/sub/case1.yml"}
+    suites = ET.parse(tmp_path / upload["with"]["path"]).getroot().findall("testsuite")
+    assert sorted(s.get("name") for s in suites) == ["specs/ring.yaml", "specs/sub/case1.yml"]

@@ -69,11 +69,9 @@ def test_entry_as_pre_commit_runs_it(user_repo):
     h = hook()
     good = run_entry(user_repo, h, ["specs/good.yaml"])
     assert good.returncode == 0, good.stderr
-    bad = run_entry(user_repo, h, ["specs/bad.yml"])
-    assert bad.returncode == 2
-    assert "specs/bad.yml:7" in bad.stderr  # subsystems: [] is on line 7
-    both = run_entry(user_repo, h, selected(user_repo, h))
+    both = run_entry(user_repo, h, selected(user_repo, h))  # pre-commit passes every selected file at once
     assert both.returncode == 2
+    assert "specs/bad.yml:7" in both.stderr  # subsystems: [] is on line 7
 
 
 def _git(root: Path, *args: str) -> None:
