@@ -7,11 +7,13 @@ import json
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import yaml
 from jsonschema import Draft202012Validator
 from typer.testing import CliRunner
 
+import cfabs
 from cfabs.cli import app
 from cfabs.schema import spec_schema
 
@@ -133,3 +135,61 @@ def test_unmutated_dump_passes_both(validator, tmp_path):
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     assert validator.is_valid(data)
     assert CliRunner().invoke(app, ["check", str(path)], catch_exceptions=False).exit_code == 1
+
+
+def _nodes(data: Any, path: tuple = ()) -> list[tuple]:
+    """Every path into ``data`` (mappings and lists), the root included."""
+    out = [path]
+    if isinstance(data, dict):
+        for k, v in data.items():
+            out += _nodes(v, path + (k,))
+    elif isinstance(data, list):
+        for i, v in enumerate(data):
+            out += _nodes(v, path + (i,))
+    return out
+
+
+def _at(data: Any, path: tuple) -> Any:
+    for p in path:
+        data = data[p]
+    return data
+
+
+@pytest.mark.parametrize("path", SPECS, ids=lambda p: p.name)
+def test_random_structural_mutations_agree_with_check(path, validator):
+    """Seeded random mutations (unknown key, deleted key, value replaced by a string, mapping or null): whatever the
+    schema rejects, the loader rejects too (a SpecError: `cfabs check` exits 2)."""
+    base = yaml.safe_load(path.read_text())
+    rng = np.random.default_rng(16)
+    rejected = 0
+    for trial in range(25):
+        data = copy.deepcopy(base)
+        nodes = _nodes(data)
+        target = nodes[int(rng.integers(len(nodes)))]
+        parent, kind = _at(data, target), int(rng.integers(4))
+        if kind == 0 and isinstance(parent, dict):
+            parent["unknown_key"] = 1
+        elif kind == 1 and isinstance(parent, dict) and parent:
+            del parent[list(parent)[int(rng.integers(len(parent)))]]
+        elif target:
+            holder = _at(data, target[:-1])
+            holder[target[-1]] = ["a string", {"k": 1}, None][int(rng.integers(3))]  # booleans: see below
+        else:
+            continue
+        if validator.is_valid(data):
+            continue
+        rejected += 1
+        with pytest.raises(cfabs.SpecError):
+            cfabs.parse_spec(yaml.safe_dump(data, sort_keys=False), source=f"{path.name}#{trial}")
+    assert rejected >= 10  # the test exercised the schema
+
+
+@pytest.mark.xfail(strict=True, reason="known bug in the spec models (cfabs/spec.py, not this module): pydantic's lax "
+                   "mode takes YAML booleans for integers and floats (M: true is M = 1); the schema rejects them")
+@pytest.mark.parametrize("key", ["M", "horizon", "epsilon", "version"])
+def test_booleans_are_not_numbers(key, validator):
+    data = yaml.safe_load(CASE1.read_text())
+    data[key] = True
+    assert not validator.is_valid(data)
+    with pytest.raises(cfabs.SpecError):
+        cfabs.parse_spec(yaml.safe_dump(data, sort_keys=False), source="bool.yaml")
