@@ -19,7 +19,6 @@ from pydantic_core import core_schema
 from .spec import SpecModel
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
-SCHEMA_ID = "https://cfabs.invalid/schema/spec-v1.json"  # an identifier, not a download location
 
 _NUMBER: JsonSchemaValue = {"type": "number"}
 _ROW: JsonSchemaValue = {"type": "array", "items": _NUMBER, "minItems": 1}
@@ -95,9 +94,9 @@ class SpecJsonSchema(GenerateJsonSchema):
 def spec_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of spec version 1, as a dict."""
     body = SpecModel.model_json_schema(schema_generator=SpecJsonSchema, mode="validation")
-    head = {"$schema": DIALECT, "$id": SCHEMA_ID}
-    body.setdefault("description", "A cfabs network spec, version 1 (see README: The spec format).")
-    return {**head, **body}
+    body["title"] = "cfabs spec, version 1"
+    body["description"] = "A network of stochastic control subsystems for cfabs (README: The spec format)."
+    return {"$schema": DIALECT, **body}
 
 
 def spec_schema_text() -> str:
