@@ -9,6 +9,7 @@ from the models as they are (``extra="forbid"`` gives ``additionalProperties: fa
 
 from __future__ import annotations
 
+import copy
 import json
 from typing import Any
 
@@ -80,7 +81,7 @@ class SpecJsonSchema(GenerateJsonSchema):
         if schema["cls"] is np.ndarray:
             if self._parser is None:
                 raise TypeError("an np.ndarray field without a known parser: add its YAML form to cfabs.schema.YAML_FORMS")
-            return json.loads(json.dumps(YAML_FORMS[self._parser]))  # a copy: callers add titles
+            return copy.deepcopy(YAML_FORMS[self._parser])  # a copy: callers add titles
         return super().is_instance_schema(schema)
 
     def model_schema(self, schema: core_schema.ModelSchema) -> JsonSchemaValue:
@@ -93,7 +94,7 @@ class SpecJsonSchema(GenerateJsonSchema):
 
 def spec_schema() -> dict[str, Any]:
     """The JSON Schema (draft 2020-12) of spec version 1, as a dict."""
-    body = SpecModel.model_json_schema(schema_generator=SpecJsonSchema, mode="validation")
+    body: dict[str, Any] = SpecModel.model_json_schema(schema_generator=SpecJsonSchema, mode="validation")
     body["title"] = "cfabs spec, version 1"
     body["description"] = "A network of stochastic control subsystems for cfabs (README: The spec format)."
     return {"$schema": DIALECT, **body}

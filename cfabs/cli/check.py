@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
+from rich.console import Console
 from rich.table import Table
 
 from .. import ci_report
-from ..check import CheckReport, check
+from ..check import CheckReport, SubsystemCheck, check
 from ..errors import SpecError
 from ..grid import Quantization
 from ..lmi import DEFAULT_TOL
@@ -41,7 +42,7 @@ def run(
         raise typer.BadParameter(f"--json prints JSON; it cannot be combined with --format {fmt}", param_hint="--json")
     fmt = "json" if json_out else fmt
     q: Quantization = quantization  # type: ignore[assignment]
-    results: list[dict] = []
+    results: list[dict[str, Any]] = []
     ci: list[ci_report.SpecResult] = []
     code = 0
     console = stdout_console()
@@ -91,7 +92,7 @@ def _emit_github(fmt: str, result: ci_report.SpecResult) -> None:
         print(line)
 
 
-def render(report: CheckReport, console) -> None:
+def render(report: CheckReport, console: Console) -> None:
     """A rich table per spec: local LMIs, constants, network conditions."""
     spec = report.spec
     title = f"{spec.source or spec.name} — {spec.name}, M = {report.lifted.M}, {report.lifted.N} subsystems"
@@ -132,9 +133,9 @@ def render(report: CheckReport, console) -> None:
                      else " — run `cfabs certify` to find the missing certificates"))
 
 
-def _grouped(report: CheckReport):
+def _grouped(report: CheckReport) -> list[tuple[list[str], SubsystemCheck]]:
     """Collapse consecutive subsystems whose printed rows are identical (e.g. from ``count:``)."""
-    out: list[tuple[list[str], object]] = []
+    out: list[tuple[list[str], SubsystemCheck]] = []
     last_key = None
     for s in report.subsystems:
         a = s.aux
