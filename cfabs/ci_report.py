@@ -117,8 +117,9 @@ def from_report(report: CheckReport, file: str | os.PathLike[str]) -> SpecResult
 
 def from_spec_error(exc: SpecError, file: str | os.PathLike[str]) -> SpecResult:
     """An invalid spec: one condition (status ``invalid``) per issue, at the issue's line and column."""
-    conds = [ConditionResult(f"spec: {i.path or '(file)'}", "invalid", (f"{i.path}: " if i.path else "") + i.message,
-                             i.line, i.column, {"path": i.path}) for i in exc.issues]
+    conds = [ConditionResult(f"spec issue {k + 1}: {i.path or '(file)'}", "invalid",
+                             (f"{i.path}: " if i.path else "") + i.message, i.line, i.column,
+                             {"path": i.path} if i.path else {}) for k, i in enumerate(exc.issues)]
     return SpecResult(str(file), Path(file).stem, "invalid", conds)
 
 

@@ -206,7 +206,8 @@ def test_junit_report(tmp_path, invalid_spec):
     errors = json_report(bad)["errors"]
     inv_cases = invalid.findall("testcase")
     assert len(inv_cases) == len(errors) == 2
-    for c, e in zip(inv_cases, errors):
+    for k, (c, e) in enumerate(zip(inv_cases, errors)):
+        assert c.get("name") == f"spec issue {k + 1}: {e['path']}"
         assert c.find("error").get("type") == "SpecError"
         assert c.get("line") == str(e["line"]) and e["message"] in c.find("error").get("message")
     assert root.get("errors") == "2" and root.get("failures") == "5"
