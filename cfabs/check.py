@@ -120,6 +120,15 @@ class CheckReport:
         }
 
 
+#: why a valid spec with ``M: auto`` is a missing condition (exit 1), not an invalid spec
+UNCHOSEN_M = "M is \"auto\": no M has been chosen yet; run `cfabs certify` to choose M and the certificates"
+
+
+def unchosen_m(spec: Spec) -> str | None:
+    """Why ``spec`` cannot be checked yet (``M: auto``: certify chooses M), or None when it can."""
+    return UNCHOSEN_M if spec.M == "auto" else None
+
+
 def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
           quantization: Quantization = "radius", lifted: LiftedNetwork | None = None) -> CheckReport:
     """Verify every condition of ``spec``.

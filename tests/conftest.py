@@ -18,6 +18,7 @@ from typing import Any
 
 import pytest
 import yaml
+from typer.testing import CliRunner
 
 import cfabs
 
@@ -158,3 +159,9 @@ def nonlinear_spec() -> cfabs.Spec:
 @pytest.fixture(scope="session")
 def motivating_spec() -> cfabs.Spec:
     return cfabs.load_spec(SPECS / "motivating-example.yaml")
+
+
+@pytest.fixture
+def runner() -> CliRunner:
+    """A CliRunner with stdout and stderr kept apart (the one definition for every CLI test)."""
+    return CliRunner()

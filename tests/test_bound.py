@@ -25,13 +25,12 @@ from helpers_bound import (
     psi_beta_tight,
     sink_one_step,
 )
+from helpers_cli import invoke
 from scipy import integrate
 from scipy.stats import norm
-from typer.testing import CliRunner
 
 import cfabs
 from cfabs.bound import bound, sweep
-from cfabs.cli.main import app
 from cfabs.cli.parse import parse_sweep
 from cfabs.errors import CertificateError, InputError, SpecError
 
@@ -39,13 +38,6 @@ from cfabs.errors import CertificateError, InputError, SpecError
 N_CELLS, PI, KAPPA_HAT, DELTA, EPS, T_D = 50, 1.47, 0.99, 0.02, 1.0, 10
 
 
-@pytest.fixture(scope="module")
-def runner() -> CliRunner:
-    return CliRunner()
-
-
-def invoke(runner: CliRunner, *args: str):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
 @pytest.fixture(scope="module")

@@ -11,6 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers_cli import invoke
 from typer.testing import CliRunner
 
 from cfabs.cli import app
@@ -21,13 +22,6 @@ CASE1 = str(SPECS / "case1-unstabilizable.yaml")
 MOTIV = str(SPECS / "motivating-example.yaml")
 
 
-@pytest.fixture
-def runner() -> CliRunner:
-    return CliRunner()
-
-
-def invoke(runner, *args):
-    return runner.invoke(app, list(args), catch_exceptions=False)
 
 
 def test_runner_separates_stdout_and_stderr(runner, tmp_path):

@@ -17,12 +17,11 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import yaml
+from helpers_cli import invoke
 from scipy.stats import beta, norm
-from typer.testing import CliRunner
 
 import cfabs
 from cfabs.certify import apply_certificates, certify
-from cfabs.cli import app
 from cfabs.errors import InputError
 from cfabs.simulate import EventCheck, clopper_pearson, simulate
 from cfabs.specfile import dump_spec
@@ -226,13 +225,6 @@ def test_nonlinear_network_runs():
 # the command
 
 
-@pytest.fixture
-def runner() -> CliRunner:
-    return CliRunner()
-
-
-def invoke(runner, *args):
-    return runner.invoke(app, [str(a) for a in args], catch_exceptions=False)
 
 
 def test_cli_consistent_exit_0_json_and_plot(runner, certified, tmp_path):

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.table import Table
 
 from .. import ci_report
-from ..check import CheckReport, SubsystemCheck, check
+from ..check import CheckReport, SubsystemCheck, check, unchosen_m
 from ..errors import SpecError
 from ..grid import Quantization
 from ..lmi import DEFAULT_TOL
@@ -50,8 +50,8 @@ def run(
     for path in specs:
         try:
             spec = load_spec(path)
-            if spec.M == "auto":  # a valid spec whose M is still to be chosen: a missing condition, not an error
-                msg = "M is \"auto\": no M has been chosen yet; run `cfabs certify` to choose M and the certificates"
+            msg = unchosen_m(spec)
+            if msg is not None:  # a valid spec whose M is still to be chosen: a missing condition, not an error
                 print(f"{path}: {msg}", file=sys.stderr)
                 results.append({"spec": str(path), "name": spec.name, "verdict": "fail", "M": "auto", "problems": [msg]})
                 ci.append(ci_report.from_unchosen_m(spec, path, msg))
