@@ -15,15 +15,16 @@ Convention 3: W̃_i is the interval hull of (G_a)_i · ∏X_j.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.linalg
 
-from .errors import LiftingError, SpecError, SpecIssue
+from .errors import ExactGridError, InternalError, LiftingError, SpecError, SpecIssue
 from .grid import (
     BoxGrid,
-    ExactGridError,
     InternalGrid,
+    Quantization,
     box_grid,
     exact_internal_grid,
     input_points_from_width,
@@ -93,7 +94,7 @@ class AuxSubsystem:
         nx, nw, nu, nxp = self.mdp_shape()
         return nx * nw * nu * nxp
 
-    def to_dict(self, quantization: str = "radius") -> dict:
+    def to_dict(self, quantization: Quantization = "radius") -> dict[str, Any]:
         """The lifted data as plain JSON-ready values (``lift --json`` / ``check --json``)."""
         return {
             "name": self.name,
@@ -142,7 +143,7 @@ class LiftedNetwork:
             out.append(self.Phi @ out[-1])
         return out
 
-    def to_dict(self, quantization: str = "radius") -> dict:
+    def to_dict(self, quantization: Quantization = "radius") -> dict[str, Any]:
         """JSON-ready summary: the same ``subsystems`` and ``network`` fields as ``check --json``."""
         return {
             "spec": str(self.spec.source) if self.spec.source is not None else self.spec.name,
@@ -177,10 +178,13 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
         ``M: auto`` without an override, a nonlinear subsystem with M > 1, or an
         ``exact`` internal grid that has no finite lattice.
     """
-    if M is None:
-        M = spec.M
-    if M == "auto" or not isinstance(M, int) or M < 1:
+    chosen = spec.M if M is None else M
+    if not isinstance(chosen, int) or chosen < 1:
         raise SpecError([spec.issue(("M",), "M is \"auto\": run `cfabs certify` to choose M, or set an integer M")], _src(spec))
+    return _lift(spec, chosen)
+
+
+def _lift(spec: Spec, M: int) -> LiftedNetwork:
     subs = spec.subsystems
     if M > 1:
         bad = [i for i, s in enumerate(subs) if s.nonlinear is not None]
@@ -226,8 +230,10 @@ def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:
             inputs = np.zeros((1, 0))
         elif isinstance(s.grid.input, InputPoints):
             inputs = s.grid.input.points
-        else:
+        elif s.sets.input is not None and isinstance(s.grid.input, np.ndarray):
             inputs = input_points_from_width(s.sets.input, s.grid.input)
+        else:
+            raise InternalError(f"{s.name}: an input matrix B without an input set or grid passed validation")
         aux.append(AuxSubsystem(
             name=s.name, index=i, A=A_aux[i], B=s.B if s.B is not None else np.zeros((s.n, 0)), D=D_aux[i],
             noise_cov=covs[i], nonlinear=s.nonlinear, state_set=s.sets.state, input_set=s.sets.input,

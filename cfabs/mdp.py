@@ -11,13 +11,17 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
+from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.lib.stride_tricks import as_strided
 from scipy.special import ndtr
 
-from .errors import AbstractionError
+from .errors import AbstractionError, InternalError
 from .nonlinear import phi_function
+
+if TYPE_CHECKING:
+    from .lift import AuxSubsystem
 
 #: largest denominator Q tried for a lattice step h = δ / Q
 QMAX = 10**6
@@ -216,7 +220,7 @@ class AxisPlan:
         return R[self.positions(ix)], Sf[self.positions(ix, self.span + 1)]
 
 
-def mean_terms(aux) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def mean_terms(aux: AuxSubsystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``)."""
     X = aux.state_grid.centres()
     tx = aux.A @ X.T
@@ -239,17 +243,18 @@ def plan_axis(lo: float, width: float, count: int, sigma: float,
     tol = POSITION_TOL * sigma if sigma > 0 else 0.0
     terms = {"x": _detect(tx, width, tol), "u": _detect(tu, width, tol), "w": _detect(tw, width, tol)}
     sizes = {"x": tx.size, "u": tu.size, "w": tw.size}
-    best = None
+    lat = {k: (t.q, t.num) for k, t in terms.items() if t.q is not None and t.num is not None}  # lattice terms
+    best: tuple[int, list[str], int, int] | None = None
     for mask in range(8):
         S = [k for b, k in enumerate("xuw") if mask >> b & 1]
-        if any(terms[k].q is None for k in S):
+        if any(k not in lat for k in S):
             continue
         Q = 1
         for k in S:
-            Q = Q * terms[k].q // math.gcd(Q, terms[k].q)
+            Q = Q * lat[k][0] // math.gcd(Q, lat[k][0])
         if Q > QMAX:
             continue
-        span = sum(int(terms[k].num.max()) * (Q // terms[k].q) for k in S)
+        span = sum(int(lat[k][1].max()) * (Q // lat[k][0]) for k in S)
         L = count * Q + span + 1
         nb = 1
         for k in "uw":
@@ -261,15 +266,17 @@ def plan_axis(lo: float, width: float, count: int, sigma: float,
         cost = nxb * nb * L
         if best is None or cost < best[0]:
             best = (cost, S, Q, span)
-    _, S, Q, span = best  # mask 0 is always admissible
-    parts = {}
+    if best is None:
+        raise InternalError("plan_axis: no admissible lattice (mask 0 is always admissible)")
+    _, S, Q, span = best
+    parts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for k in "xuw":
         t = terms[k]
         if k in S:
-            parts[k] = (np.full(t.values.size, t.vmin), t.num * (Q // t.q))
+            parts[k] = (np.full(t.values.size, t.vmin), lat[k][1] * (Q // lat[k][0]))
         else:
             parts[k] = (t.values.copy(), np.zeros(t.values.size, dtype=np.int64))
-    residual = sum(terms[k].residual for k in S)
+    residual = float(sum(terms[k].residual for k in S))
     return AxisPlan(lo=lo, width=width, count=count, sigma=sigma, Q=Q, span=span,
                     x_outer="x" not in S, u_outer="u" not in S, w_outer="w" not in S,
                     x_base=parts["x"][0], x_off=parts["x"][1], u_base=parts["u"][0], u_off=parts["u"][1],
@@ -343,7 +350,10 @@ class KernelPlan:
                 return
             # arithmetic offsets: each (ŵ) slab is a strided view of the lattice (no index arrays)
             aw, au = steps
-            sw, su = a.flat_steps(a.span + 1)
+            sink_steps = a.flat_steps(a.span + 1)
+            if sink_steps is None:
+                raise InternalError("flat_steps: the sink lattice has offsets where the cell lattice has none")
+            sw, su = sink_steps
             Cf, Sf = C.reshape(-1), S.reshape(-1)
             p0 = int(a.positions_origin(ix))
             N, Q, nu = a.count, a.Q, dst.shape[1]
@@ -365,7 +375,7 @@ class KernelPlan:
         dst[..., nx] = -np.expm1(np.sum([np.log1p(-s) for s in outs], axis=0))
 
 
-def make_plan(aux, *, quad_tol: float | None = None) -> KernelPlan | CorrelatedPlan:
+def make_plan(aux: AuxSubsystem, *, quad_tol: float | None = None) -> KernelPlan | CorrelatedPlan:
     """The kernel plan of an auxiliary subsystem (``algo:MC_app`` line 5, ``eq:trans_prob``).
 
     Diagonal Σ: a :class:`KernelPlan` (products of 1-D masses on lattices).
@@ -451,7 +461,10 @@ def _choose_rule(width: float, s1: float, c: float, tau: float, tol: float) -> t
             i = int(np.argmin(cb))
             if fallback is None or cb[i] < fallback[2]:
                 fallback = (splits, int(nodes[0, i]), float(cb[i]), float(ob[i]))
-    return best if best is not None else fallback
+    chosen = best if best is not None else fallback
+    if chosen is None:
+        raise InternalError("no quadrature rule was evaluated")
+    return chosen
 
 
 @dataclass(frozen=True)
@@ -521,7 +534,8 @@ class CorrelatedPlan:
         nx, nw, nu, _ = self.shape
         return int(nx * nw * nu * self.count[0] * self.splits * self.nodes * (self.count[1] + 2))
 
-    def lattices(self, ix: int) -> list:
+    def lattices(self, ix: int) -> list[tuple[np.ndarray, np.ndarray]]:
+        """No lattices: correlated noise is integrated row by row."""
         return []
 
     def _nodes(self) -> tuple[np.ndarray, np.ndarray]:
@@ -537,7 +551,7 @@ class CorrelatedPlan:
         m = (self.tx[:, xs:xe, None, None] + self.tw[:, None, ws:we, None] + self.tu[:, None, None, :])
         return np.moveaxis(m, 0, -1)
 
-    def rows(self, xs: int, xe: int, out: np.ndarray | None = None, cache=None, ws: int = 0,
+    def rows(self, xs: int, xe: int, out: np.ndarray | None = None, cache: object = None, ws: int = 0,
              we: int | None = None) -> np.ndarray:
         """Rows ``P[xs:xe, ws:we]``, shape (xe - xs, we - ws, n_u, n_x + 1), sink last."""
         nx, nw, nu, nxp = self.shape
@@ -567,7 +581,7 @@ class CorrelatedPlan:
         return out
 
 
-def make_correlated_plan(aux, *, quad_tol: float = QUAD_TOL) -> CorrelatedPlan:
+def make_correlated_plan(aux: AuxSubsystem, *, quad_tol: float = QUAD_TOL) -> CorrelatedPlan:
     """The :class:`CorrelatedPlan` of a 2-D subsystem with non-diagonal Σ."""
     cov = np.asarray(aux.noise_cov, dtype=float)
     s11, s12, s22 = float(cov[0, 0]), float(cov[0, 1]), float(cov[1, 1])
@@ -587,7 +601,7 @@ def make_correlated_plan(aux, *, quad_tol: float = QUAD_TOL) -> CorrelatedPlan:
                           tw=np.asarray(tw, dtype=float), splits=splits, nodes=nodes, cell_bound=cb, outside_bound=ob)
 
 
-def reference_row(aux, ix: int, iw: int, iu: int) -> np.ndarray:
+def reference_row(aux: AuxSubsystem, ix: int, iw: int, iu: int) -> np.ndarray:
     """Straightforward ``eq:trans_prob`` for one row, for tests and spot checks (slow, no lattice)."""
     x = aux.state_grid.centres()[ix]
     mu = aux.A @ x

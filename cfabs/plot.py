@@ -83,6 +83,7 @@ def _policy_panel(fig: Any, ax0: Any, g: PolicyGroup) -> None:
     img = np.where(g.safe_mask[:, None], img, np.nan)
     vals = np.unique(img[np.isfinite(img)])
     norm = None
+    cmap: Any
     if 1 <= vals.size <= 10:
         cmap = ListedColormap(plt.get_cmap("viridis")(np.linspace(0, 1, vals.size)))
         mids = (vals[1:] + vals[:-1]) / 2

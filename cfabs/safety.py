@@ -11,6 +11,7 @@ import numpy as np
 import yaml
 
 from .errors import UsageError
+from .grid import BoxGrid
 from .lift import AuxSubsystem, LiftedNetwork
 from .spec import interval_image
 
@@ -106,7 +107,7 @@ def shrink_box(box: np.ndarray, eps: float) -> np.ndarray:
     return out
 
 
-def safe_cells(grid, box: np.ndarray) -> np.ndarray:
+def safe_cells(grid: BoxGrid, box: np.ndarray) -> np.ndarray:
     """Cells whose representative point (the centre, which *is* the abstract state) lies in the closed ``box``."""
     c = grid.centres()
     return np.all((c >= box[:, 0]) & (c <= box[:, 1]), axis=1)

@@ -287,7 +287,7 @@ class _Inputs:
     def __call__(self, j: int, R: int, k: np.ndarray) -> np.ndarray:
         if self.mode == "zero" or self.cp.m == 0:
             return np.zeros((R, self.cp.m))
-        if self.mode == "fixed":
+        if self.mode == "fixed" and self.fixed is not None:
             return np.broadcast_to(self.fixed, (R, self.cp.m))
         flat = self.cp.flat_index(k)[:, self.subs]  # (R, N_in)
         uidx = self.table[np.arange(self.subs.size)[None, :], j, flat]  # (R, N_in)

@@ -26,9 +26,8 @@ from .lift import AuxSubsystem, LiftedNetwork, lift
 from .safety import internal_mask, parse_safe, safe_cells, safe_internal_boxes, shrink_box
 from .spec import Spec, load_spec
 from .store import subsystem_key
-from .store.atomic import write_dir_atomic
 from .store.fit import open_mdps
-from .store.policies import POLICY_MANIFEST, _json_box
+from .store.policies import POLICY_MANIFEST, _json_box, write_policy_dir
 
 ADVERSARIES = ("safe", "full")
 ProgressFn = Callable[[int, int], None]
@@ -229,7 +228,7 @@ class SynthesisResult:
             with open(d / POLICY_MANIFEST, "w", encoding="utf-8") as f:
                 json.dump(self.manifest(), f, indent=1, allow_nan=False)
 
-        return write_dir_atomic(out, fill, force=force)
+        return write_policy_dir(out, fill, force=force)
 
 
 # ----------------------------------------------------------------------------- the whole network
