@@ -1,8 +1,8 @@
 """cfabs.mdp against independent computations: scipy.stats.norm masses, Owen's T bivariate masses, lattices by hand.
 
 Every comparison states its tolerance: absolute ``atol`` at the level of the
-reference's own rounding (~1e-16 per ndtr) plus the plan's recorded
-``error_bound`` where the plan claims one.
+reference's own rounding (~1e-16 per ndtr, plus the conditioning ~eps·|x|/σ of
+edges and means in double precision) plus the plan's recorded ``error_bound``.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ import math
 
 import numpy as np
 import pytest
+from helpers_mdp import bvn_cdf, bvn_row, indep_mean, make_aux, scipy_row_diag
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.stats import norm
@@ -29,7 +30,6 @@ from cfabs.mdp import (
     single_transition,
     upper_mass,
 )
-from tests.helpers_mdp import bvn_cdf, bvn_row, indep_mean, make_aux, scipy_row_diag
 
 FAST = settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 EPS = float(np.finfo(float).eps)
@@ -164,6 +164,11 @@ def test_plan_axis_shares_lattice_terms_and_keeps_others_outer():
             for iw in range(tw.size):
                 mu = a.x_base[ix] + a.u_base[iu] + a.w_base[iw] + (a.x_off[ix] + a.u_off[iu] + a.w_off[iw]) * a.h
                 assert mu == pytest.approx(tx[ix] + tu[iu] + tw[iw], abs=1e-14)
+    # one x̂ term moved 1e-9 (≫ POSITION_TOL σ) off the lattice: x̂ no longer shares it
+    bad = tx.copy()
+    bad[3] += 1e-9
+    b = plan_axis(-2.0, delta, 8, sigma, bad, tu, tw)
+    assert b.x_outer and b.residual < POSITION_TOL * sigma
 
 
 @FAST
