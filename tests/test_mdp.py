@@ -413,3 +413,38 @@ def test_axis_error_bound_covers_rounding_of_edges():
                 worst = max(worst, float(np.abs(m[iw, iu] - ref).max()))
     # the reference's own error: one rounding of z (≤ φ(z)|z| eps/2) and ndtr's few ulp: below 5e-16
     assert worst <= a.error_bound + 5e-16, (worst, a.error_bound)
+
+
+# ----------------------------------------------------------------------------- degenerate noise and the sink
+
+
+def _one_hot_by_grid(aux, ix, iw, iu) -> np.ndarray:
+    """Zero noise: all mass on the cell ``BoxGrid.index_of`` assigns to the mean (grid.py's rule), else the sink."""
+    nxp = aux.mdp_shape()[-1]
+    k = int(aux.state_grid.index_of(indep_mean(aux, ix, iw, iu)[None])[0])
+    row = np.zeros(nxp)
+    row[k if k >= 0 else nxp - 1] = 1.0
+    return row
+
+
+def test_far_means_go_to_the_sink_last_and_zero_noise_off_edges():
+    aux = make_aux([[1.0]], lo=[0.0], widths=[0.5], counts=[3], cov=[[0.01]], B=[[1.0]], inputs=[-40.0, 0.1, 40.0])
+    P = _all_rows(make_plan(aux), aux)
+    np.testing.assert_allclose(P[:, 0, 0], np.tile([0, 0, 0, 1.0], (3, 1)), rtol=0, atol=1e-300)
+    np.testing.assert_allclose(P[:, 0, 2], np.tile([0, 0, 0, 1.0], (3, 1)), rtol=0, atol=1e-300)
+    # σ = 0 (the spec accepts R = 0): off the cell edges each row is the indicator of the mean's cell
+    aux0 = make_aux([[1.0]], lo=[0.0], widths=[0.5], counts=[3], cov=[[0.0]], B=[[1.0]], inputs=[-0.6, 0.1, 0.3, 1.0])
+    P0 = _all_rows(make_plan(aux0), aux0)
+    for ix, iw, iu in _indices(aux0.mdp_shape()):
+        np.testing.assert_array_equal(P0[ix, iw, iu], _one_hot_by_grid(aux0, ix, iw, iu), err_msg=str((ix, iu)))
+
+
+@pytest.mark.xfail(strict=True, reason="σ = 0 (R = 0 passes the spec): a mean exactly on a cell edge goes to the "
+                   "cell below (d = e - μ >= 0 gives z = +inf), a mean exactly at lo goes to the sink, while "
+                   "BoxGrid.index_of puts interior edges in the cell above and keeps lo (and hi) inside the state set")
+def test_zero_noise_edges_follow_the_grid_cell_rule():
+    # x̂ = 0.25, 0.75; means x̂ + u hit lo = 0, the interior edge 0.5 and hi = 1
+    aux = make_aux([[1.0]], lo=[0.0], widths=[0.5], counts=[2], cov=[[0.0]], B=[[1.0]], inputs=[-0.25, 0.25])
+    P = _all_rows(make_plan(aux), aux)
+    for ix, iw, iu in _indices(aux.mdp_shape()):
+        np.testing.assert_array_equal(P[ix, iw, iu], _one_hot_by_grid(aux, ix, iw, iu), err_msg=str((ix, iu)))
