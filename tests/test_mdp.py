@@ -448,3 +448,13 @@ def test_zero_noise_edges_follow_the_grid_cell_rule():
     P = _all_rows(make_plan(aux), aux)
     for ix, iw, iu in _indices(aux.mdp_shape()):
         np.testing.assert_array_equal(P[ix, iw, iu], _one_hot_by_grid(aux, ix, iw, iu), err_msg=str((ix, iu)))
+
+
+def test_correlated_rows_chunks_agree_with_full_rows():
+    aux = _corr_aux(np.random.default_rng(21))
+    plan = make_plan(aux)
+    nx, nw, _, _ = aux.mdp_shape()
+    full = _all_rows(plan, aux)
+    for xs in range(nx):
+        for ws in range(nw):
+            np.testing.assert_allclose(plan.rows(xs, xs + 1, ws=ws, we=ws + 1)[0, 0], full[xs, ws], rtol=1e-14, atol=0)
