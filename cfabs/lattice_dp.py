@@ -1,0 +1,395 @@
+"""Implicit dynamic programming on lattice MDPs: Q-values from the lattice of cell masses, no rows.
+
+Along axis d a row of a :class:`cfabs.mdp.KernelPlan` is ``C_d[r, p + Q_d j]``, j < N_d, at position
+``p = span_d - x_off_d[x̂] - u_off_d[ν̂] - w_off_d[ŵ]`` (``eq:trans_prob``). So ``Σ_x' P v`` for *every*
+position is a separable correlation of the value vector with the lattices (FFT or direct, by a cost
+model), one 1-D pass per axis; the sink adds ``v_sink (1 - Π_d (1 - S_d))`` exactly as the rows do.
+The min over ŵ (max for exits) is a sliding-window extremum over the ŵ offsets when these form a box
+of arithmetic progressions, else a chunked gather; the choice over ν̂ reads an (n_x, n_u) table.
+Public DPs: :func:`worst_case_exit`, :func:`safety_dp`, :func:`closed_loop_exit`, :func:`min_exit_dp`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import scipy.fft as sfft
+from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+from .mdp import KernelPlan
+
+#: elements of the (x̂ chunk, ŵ, ν̂) gather table held at once
+GATHER_FLOATS = 2**22
+#: the window path is taken when WINDOW_FACTOR · axes · table size < the gather's (x̂, ŵ, ν̂) count
+WINDOW_FACTOR = 3.0
+
+#: lattices per axis as the lattice format stores them: (C, S) with leading dimension n_x (x_outer) or 1
+Lattices = Sequence[tuple[Any, Any]]
+
+
+def _row(arr: Any, r: int) -> np.ndarray:
+    """Row ``r`` of a stored lattice array (ndarray, memmap, or an object with ``read(start, stop)``)."""
+    if hasattr(arr, "read"):
+        return np.asarray(arr.read(r, r + 1)[0], dtype=float)
+    return np.asarray(arr[r], dtype=float)
+
+
+def lattice_of(plan: KernelPlan, lattices: Lattices | None, ix: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The per-axis (C, S) of x̂ index ``ix``: read from ``lattices`` or computed from ``plan`` (None)."""
+    if lattices is None:
+        return plan.lattices(ix)
+    return [(_row(C, ix if a.x_outer else 0), _row(S, ix if a.x_outer else 0))
+            for a, (C, S) in zip(plan.axes, lattices)]
+
+
+def from_mdp(mdp: Any) -> tuple[KernelPlan, Lattices]:
+    """(plan, stored lattices) of a lattice-format :class:`cfabs.abstract.SubsystemMDP` (read-only access)."""
+    backend = getattr(mdp, "_backend", None)
+    plan = getattr(backend, "plan", None)
+    if getattr(mdp, "format", None) != "lattice" or not isinstance(plan, KernelPlan):
+        raise TypeError(f"{mdp!r} is not a lattice-format MDP with a KernelPlan")
+    return plan, backend.arrays
+
+
+# ----------------------------------------------------------------------------- correlation passes
+
+
+def _corr_cost(M: int, R: int, P: int, N: int, Q: int, L: int) -> tuple[float, float]:
+    """(direct, fft) cost estimates in multiply-adds for one axis pass."""
+    T = -(-L // Q)
+    n = sfft.next_fast_len(T, real=True)
+    fft = R * Q * n * (2.5 * math.log2(max(n, 2)) + 1) + M * (R * Q * n * (2.5 * math.log2(max(n, 2)) + 4))
+    return float(M) * R * P * N, fft
+
+
+def correlate_axis(C: np.ndarray, V: np.ndarray, Q: int, P: int, method: str = "auto") -> np.ndarray:
+    """``out[m, r, p] = Σ_j C[r, p + Q j] V[m, j]`` for p < P: shapes C (R, L), V (M, N) -> (M, R, P).
+
+    ``method`` "direct", "fft" or "auto" (the cheaper by :func:`_corr_cost`).
+    """
+    R, L = C.shape
+    M, N = V.shape
+    T = -(-L // Q)
+    nq = -(-P // Q)
+    if method == "auto":
+        d, f = _corr_cost(M, R, P, N, Q, L)
+        method = "direct" if d <= f else "fft"
+    A = np.zeros((R, T * Q))
+    A[:, :L] = C
+    A = A.reshape(R, T, Q)
+    if method == "direct":
+        out = np.zeros((M, R, nq, Q))
+        for j in range(N):
+            out += V[:, j, None, None, None] * A[None, :, j:j + nq, :]
+    else:
+        n = sfft.next_fast_len(T, real=True)
+        FA = sfft.rfft(A, n=n, axis=1)  # (R, n', Q)
+        FV = sfft.rfft(V[:, ::-1], n=n, axis=1)  # (M, n')
+        out = sfft.irfft(FV[:, None, :, None] * FA[None], n=n, axis=2)[:, :, N - 1:N - 1 + nq, :]
+    return out.reshape(M, R, nq * Q)[:, :, :P]
+
+
+def position_table(plan: KernelPlan, lat: list[tuple[np.ndarray, np.ndarray]], v_ext: np.ndarray,
+                   method: str = "auto") -> np.ndarray:
+    """Q-value at every lattice position: ``H[r_0, p_0, r_1, p_1, ...]`` (``P_d = span_d + 1``).
+
+    ``H = Σ_j Π_d C_d[r_d, p_d + Q_d j_d] v[j] + v_sink (1 - Π_d (1 - S_d[r_d, p_d]))`` — successive 1-D
+    passes over the axes (last first); ``v_ext`` has n_x + 1 entries, sink last.
+    """
+    axes = plan.axes
+    dims = [a.count for a in axes]
+    nx = int(np.prod(dims))
+    v = np.asarray(v_ext, dtype=float)
+    X = v[:nx].reshape(dims)
+    for d in range(len(axes) - 1, -1, -1):
+        a, (C, _) = axes[d], lat[d]
+        X2 = np.moveaxis(X, d, -1)
+        lead = X2.shape[:-1]
+        Y = correlate_axis(np.asarray(C, dtype=float).reshape(-1, a.L), X2.reshape(-1, a.count),
+                           a.Q, a.span + 1, method)
+        Y = Y.reshape(lead + Y.shape[1:])
+        X = np.moveaxis(Y, [-2, -1], [d, d + 1])
+    vs = float(v[nx])
+    if vs != 0.0:
+        if len(axes) == 1:
+            X = X + vs * np.asarray(lat[0][1], dtype=float).reshape(X.shape)
+        else:
+            logs = 0.0
+            for d, (a, (_, S)) in enumerate(zip(axes, lat)):
+                shape = [1] * (2 * len(axes))
+                shape[2 * d], shape[2 * d + 1] = -1, a.span + 1
+                logs = logs + np.log1p(-np.asarray(S, dtype=float).reshape(shape))
+            X = X + vs * -np.expm1(logs)
+    return np.ascontiguousarray(X)
+
+
+# ----------------------------------------------------------------------------- min / max over ŵ
+
+
+def _ap(values: np.ndarray) -> tuple[int, int, int] | None:
+    """(start, step, count) when the sorted unique ``values`` are an arithmetic progression, else None."""
+    u = np.unique(values)
+    if u.size == 1:
+        return int(u[0]), 1, 1
+    d = np.diff(u)
+    return (int(u[0]), int(d[0]), int(u.size)) if np.all(d == d[0]) else None
+
+
+def _trailing(H: np.ndarray, axis: int, step: int, k: int, op: str) -> np.ndarray:
+    """``out[.., p, ..] = op_{i<k} H[.., p - step i, ..]`` along ``axis`` (valid for p ≥ step (k - 1))."""
+    if k <= 1:
+        return H
+    X = np.moveaxis(H, axis, -1)
+    P = X.shape[-1]
+    nm = -(-P // step)
+    pad = nm * step - P
+    if pad:
+        X = np.concatenate([X, np.repeat(X[..., -1:], pad, axis=-1)], axis=-1)
+    X = X.reshape(X.shape[:-1] + (nm, step))
+    f = minimum_filter1d if op == "min" else maximum_filter1d
+    Y = f(X, size=k, axis=-2, origin=(k - 1) // 2, mode="nearest")
+    Y = Y.reshape(Y.shape[:-2] + (nm * step,))[..., :P]
+    return np.moveaxis(Y, -1, axis)
+
+
+@dataclass(frozen=True)
+class _Index:
+    """Flat positions in :func:`position_table` of every (x̂, ŵ ∈ mask, ν̂), and the window plan when it applies."""
+
+    base_x: np.ndarray  # (n_x,)
+    base_uw: np.ndarray  # (n_w in mask, n_u)
+    window: tuple[tuple[int, int, int], ...] | None  # per axis (start, step, count) of the ŵ offsets
+    base_u0: np.ndarray | None  # (n_u,) flat position of ν̂ at ŵ offset 0 (window path)
+    table_size: int
+
+
+def _index(plan: KernelPlan, w_mask: np.ndarray | None) -> _Index:
+    nx, nw, nu, _ = plan.shape
+    wm = np.ones(nw, dtype=bool) if w_mask is None else np.asarray(w_mask, dtype=bool).reshape(nw)
+    iw, iu = np.flatnonzero(wm), np.arange(nu)
+    sizes = [(a.nb_u * a.nb_w) * (a.span + 1) for a in plan.axes]
+    mult = [int(np.prod(sizes[d + 1:])) for d in range(len(sizes))]
+    base_x = np.zeros(nx, dtype=np.int64)
+    base_uw = np.zeros((iw.size, nu), dtype=np.int64)
+    base_u0 = np.zeros(nu, dtype=np.int64)
+    window = []
+    for a, m in zip(plan.axes, mult):
+        P = a.span + 1
+        ru = (iu if a.u_outer else np.zeros(nu, dtype=np.int64)) * a.nb_w
+        rw = iw if a.w_outer else np.zeros(iw.size, dtype=np.int64)
+        base_x -= m * a.x_off.astype(np.int64)
+        base_uw += m * ((ru[None, :] + rw[:, None]) * P + a.span - a.u_off[None, :] - a.w_off[iw][:, None])
+        base_u0 += m * (ru * P + a.span - a.u_off)
+        window.append(None if a.w_outer else _ap(a.w_off[iw]))
+    box = all(w is not None for w in window)
+    if box:
+        offs = np.stack([a.w_off[iw] for a in plan.axes], axis=1)
+        box = np.unique(offs, axis=0).shape[0] == int(np.prod([w[2] for w in window]))
+    return _Index(base_x, base_uw, tuple(window) if box else None, base_u0 if box else None, int(np.prod(sizes)))
+
+
+def _reduce_w(H: np.ndarray, idx: _Index, ixs: np.ndarray, op: str, naxes: int) -> np.ndarray:
+    """``op`` over ŵ (in the mask) of Q[x̂, ŵ, ν̂] for x̂ in ``ixs``: shape (len(ixs), n_u)."""
+    Hf = H.reshape(-1)
+    nw, nu = idx.base_uw.shape
+    gather_cost = ixs.size * nw * nu
+    if idx.window is not None and WINDOW_FACTOR * naxes * idx.table_size < gather_cost:
+        W = H
+        shift = np.int64(0)
+        mult = 1
+        for d in range(naxes - 1, -1, -1):
+            start, step, k = idx.window[d]
+            W = _trailing(W, 2 * d + 1, step, k, op)
+            shift += mult * start
+            mult *= W.shape[2 * d] * W.shape[2 * d + 1]
+        pos = idx.base_x[ixs, None] + idx.base_u0[None, :] - shift
+        return W.reshape(-1)[pos]
+    out = np.empty((ixs.size, nu))
+    red = np.min if op == "min" else np.max
+    step = max(1, GATHER_FLOATS // max(1, nw * nu))
+    for s in range(0, ixs.size, step):
+        blk = ixs[s:s + step]
+        out[s:s + step] = red(Hf[idx.base_x[blk, None, None] + idx.base_uw[None]], axis=1)
+    return out
+
+
+def reduced_q(plan: KernelPlan, lattices: Lattices | None, v_ext: np.ndarray, *, w_op: str = "min",
+              w_mask: np.ndarray | None = None, method: str = "auto", index: _Index | None = None) -> np.ndarray:
+    """``op_{ŵ ∈ mask} Σ_x' P(x' | x̂, ŵ, ν̂) v_ext(x')`` for every (x̂, ν̂): shape (n_x, n_u), no rows built.
+
+    ``w_op`` "min" (safety: adversarial ŵ) or "max" (exit mass). Plans with a lattice per x̂
+    (``x_outer``) compute one position table per x̂ (memory: one table).
+    """
+    nx, _, nu, _ = plan.shape
+    idx = _index(plan, w_mask) if index is None else index
+    if plan.x_shared:
+        H = position_table(plan, lattice_of(plan, lattices, 0), v_ext, method)
+        return _reduce_w(H, idx, np.arange(nx), w_op, len(plan.axes))
+    out = np.empty((nx, nu))
+    for ix in range(nx):
+        H = position_table(plan, lattice_of(plan, lattices, ix), v_ext, method)
+        out[ix] = _reduce_w(H, idx, np.array([ix]), w_op, len(plan.axes))[0]
+    return out
+
+
+def q_values(plan: KernelPlan, lattices: Lattices | None, v_ext: np.ndarray, method: str = "auto") -> np.ndarray:
+    """The full Q[x̂, ŵ, ν̂] (n_x, n_w, n_u) from the lattice (for small MDPs and tests)."""
+    nx, nw, nu, _ = plan.shape
+    idx = _index(plan, None)
+    out = np.empty((nx, nw, nu))
+    H = None
+    for ix in range(nx):
+        if H is None or not plan.x_shared:
+            H = position_table(plan, lattice_of(plan, lattices, ix), v_ext, method).reshape(-1)
+        out[ix] = H[idx.base_x[ix] + idx.base_uw]
+    return out
+
+
+# ----------------------------------------------------------------------------- dynamic programmes
+
+
+def _pick(X: np.ndarray, op: str, tie_tol: float) -> np.ndarray:
+    """Per row, the first ν̂ whose value is within ``tie_tol`` of the best (``op`` "max" or "min")."""
+    if op == "max":
+        return np.argmax(X >= X.max(axis=1, keepdims=True) - tie_tol, axis=1)
+    return np.argmax(X <= X.min(axis=1, keepdims=True) + tie_tol, axis=1)
+
+
+def _mask(mask: np.ndarray | None, n: int, what: str) -> np.ndarray | None:
+    if mask is None:
+        return None
+    m = np.asarray(mask, dtype=bool).reshape(n)
+    if not m.any():
+        raise ValueError(f"{what} is empty: the adversary has no internal input to choose")
+    return m
+
+
+def worst_case_exit(plan: KernelPlan, lattices: Lattices | None, horizon: int, *,
+                    w_mask: np.ndarray | None = None, method: str = "auto",
+                    progress: Callable[[int], None] | None = None) -> np.ndarray:
+    """P(reach the sink within ``horizon``), max over ν̂ and ŵ (∈ ``w_mask``): as :func:`cfabs.dp.worst_case_exit`.
+
+    ``v_0 = 0``, ``v_{t+1}(x) = clip(max_{ŵ, ν̂} [P(sink | ·) + Σ_x' P(x' | ·) v_t(x')], 0, 1)`` (convention 8).
+    """
+    nx, nw = plan.shape[0], plan.shape[1]
+    idx = _index(plan, _mask(w_mask, nw, "w_mask"))
+    v = np.zeros(nx + 1)
+    v[nx] = 1.0
+    for t in range(int(horizon)):
+        X = reduced_q(plan, lattices, v, w_op="max", method=method, index=idx)
+        v[:nx] = np.clip(X.max(axis=1), 0.0, 1.0)
+        if progress is not None:
+            progress(t + 1)
+    return v[:nx].copy()
+
+
+def safety_dp(plan: KernelPlan, lattices: Lattices | None, safe_mask: np.ndarray, horizon: int, *,
+              internal_mask: np.ndarray | None = None, tie_tol: float = 1e-12, method: str = "auto",
+              progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Max-min safety DP (convention 9) as :func:`cfabs.synthesize.safety_dp`, from the lattice.
+
+    ``V_T = 1_S``, ``V_t = 1_S · max_ν̂ min_{ŵ ∈ mask} Σ P V_{t+1}`` (sink value 0). Ties: the first
+    ν̂ whose value is within ``tie_tol`` of the maximum (``tie_tol = 0`` is np.argmax's first maximiser;
+    the default absorbs the rounding difference between correlation and row sums, so exact ties of
+    the streamed DP pick the same index). ``value[t]`` is the chosen ν̂'s value.
+
+    Returns
+    -------
+    policy : ndarray of int32 (T, n_x)
+    value : ndarray (T + 1, n_x)
+    """
+    nx, nw = plan.shape[0], plan.shape[1]
+    T = int(horizon)
+    if T < 1:
+        raise ValueError(f"the horizon must be at least 1, found {T}")
+    safe = np.asarray(safe_mask, dtype=bool).reshape(nx)
+    idx = _index(plan, _mask(internal_mask, nw, "internal_mask"))
+    value = np.empty((T + 1, nx))
+    policy = np.empty((T, nx), dtype=np.int32)
+    value[T] = safe
+    v = np.zeros(nx + 1)
+    rows = np.arange(nx)
+    for k, t in enumerate(range(T - 1, -1, -1)):
+        v[:nx] = value[t + 1]
+        X = reduced_q(plan, lattices, v, w_op="min", method=method, index=idx)
+        best = _pick(X, "max", tie_tol)
+        value[t] = np.where(safe, np.clip(X[rows, best], 0.0, 1.0), 0.0)
+        policy[t] = best
+        if progress is not None:
+            progress(k + 1)
+    return policy, value
+
+
+def closed_loop_exit(plan: KernelPlan, lattices: Lattices | None, policy: np.ndarray | int, horizon: int | None = None,
+                     *, w_mask: np.ndarray | None = None, method: str = "auto") -> np.ndarray:
+    """P(reach the sink within the horizon) under ν̂ = policy[t, x̂], ŵ adversarial in ``w_mask`` (issue 12 part 1).
+
+    ``policy``: (T, n_x) input indices per M-step (as written by ``synthesize``), (n_x,) or one int
+    (a fixed ν̂, ``--input``); ``horizon`` defaults to T. ``e_T = 0``,
+    ``e_t(x) = clip(max_{ŵ} [P(sink | x, ŵ, π_t(x)) + Σ_x' P(x' | ·) e_{t+1}(x')], 0, 1)``.
+
+    Returns
+    -------
+    ndarray (T + 1, n_x)
+        ``e[t]`` = worst-case exit probability from step t; ``e[0]`` is the closed-loop exit mass.
+    """
+    nx, nw, nu, _ = plan.shape
+    pol = np.asarray(policy, dtype=np.int64)
+    T = int(horizon) if horizon is not None else (pol.shape[0] if pol.ndim == 2 else None)
+    if T is None:
+        raise ValueError("give the horizon for a stationary policy")
+    pol = np.broadcast_to(pol if pol.ndim == 2 else pol.reshape(1, -1) if pol.ndim == 1 else pol.reshape(1, 1),
+                          (pol.shape[0] if pol.ndim == 2 else T, nx))
+    if pol.shape[0] < T or pol.min() < 0 or pol.max() >= nu:
+        raise ValueError(f"policy of shape {pol.shape} with inputs in [{pol.min()}, {pol.max()}] does not cover "
+                         f"T = {T} steps of {nx} states with {nu} inputs")
+    idx = _index(plan, _mask(w_mask, nw, "w_mask"))
+    e = np.zeros((T + 1, nx))
+    v = np.zeros(nx + 1)
+    v[nx] = 1.0
+    rows = np.arange(nx)
+    for t in range(T - 1, -1, -1):
+        v[:nx] = e[t + 1]
+        X = reduced_q(plan, lattices, v, w_op="max", method=method, index=idx)
+        e[t] = np.clip(X[rows, pol[t]], 0.0, 1.0)
+    return e
+
+
+def min_exit_dp(plan: KernelPlan, lattices: Lattices | None, horizon: int, *, w_mask: np.ndarray | None = None,
+                avoid_mask: np.ndarray | None = None, tie_tol: float = 1e-12,
+                method: str = "auto") -> tuple[np.ndarray, np.ndarray]:
+    """Synthesis minimising P(reach the sink [or a state outside ``avoid_mask``]) (issue 12 part 2).
+
+    ``E_T = 1 - 1_A`` (A = ``avoid_mask``, default all states), ``E_t = 1 on ¬A``, else
+    ``E_t(x) = min_ν̂ max_{ŵ ∈ mask} [P(sink | ·) + Σ_x' P(x' | ·) E_{t+1}(x')]``. Ties: the first ν̂
+    within ``tie_tol`` of the minimum.
+
+    Returns
+    -------
+    policy : ndarray of int32 (T, n_x)
+    value : ndarray (T + 1, n_x)
+        ``value[0]`` = the minimal worst-case exit probability over the horizon.
+    """
+    nx, nw = plan.shape[0], plan.shape[1]
+    T = int(horizon)
+    if T < 1:
+        raise ValueError(f"the horizon must be at least 1, found {T}")
+    keep = np.ones(nx, dtype=bool) if avoid_mask is None else np.asarray(avoid_mask, dtype=bool).reshape(nx)
+    idx = _index(plan, _mask(w_mask, nw, "w_mask"))
+    value = np.empty((T + 1, nx))
+    policy = np.empty((T, nx), dtype=np.int32)
+    value[T] = np.where(keep, 0.0, 1.0)
+    v = np.zeros(nx + 1)
+    v[nx] = 1.0
+    rows = np.arange(nx)
+    for t in range(T - 1, -1, -1):
+        v[:nx] = value[t + 1]
+        X = reduced_q(plan, lattices, v, w_op="max", method=method, index=idx)
+        best = _pick(X, "min", tie_tol)
+        value[t] = np.where(keep, np.clip(X[rows, best], 0.0, 1.0), 1.0)
+        policy[t] = best
+    return policy, value
