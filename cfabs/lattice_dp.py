@@ -218,14 +218,19 @@ def _reduce_w(H: np.ndarray, idx: _Index, ixs: np.ndarray, op: str, naxes: int) 
 
 
 def reduced_q(plan: KernelPlan, lattices: Lattices | None, v_ext: np.ndarray, *, w_op: str = "min",
-              w_mask: np.ndarray | None = None, method: str = "auto", index: _Index | None = None) -> np.ndarray:
+              w_mask: np.ndarray | None = None, method: str = "auto", index: _Index | None = None,
+              bnb: bool | None = None) -> np.ndarray:
     """``op_{ŵ ∈ mask} Σ_x' P(x' | x̂, ŵ, ν̂) v_ext(x')`` for every (x̂, ν̂): shape (n_x, n_u), no rows built.
 
     ``w_op`` "min" (safety: adversarial ŵ) or "max" (exit mass). Plans with a lattice per x̂
-    (``x_outer``) compute one position table per x̂ (memory: one table).
+    (``x_outer``) compute one position table per x̂ (memory: one table), or, for 1-D plans with
+    wide ŵ windows (``bnb`` None: by cost; True forces it), a branch and bound on the positions
+    (:func:`_bnb_reduce`, exact to ``BNB_TOL``) that evaluates a small part of the lattice.
     """
     nx, _, nu, _ = plan.shape
     idx = _index(plan, w_mask) if index is None else index
+    if bnb or (bnb is None and _bnb_applies(plan, idx)):
+        return _bnb_reduce(plan, idx, np.asarray(v_ext, dtype=float), w_op)
     if plan.x_shared:
         H = position_table(plan, lattice_of(plan, lattices, 0), v_ext, method)
         return _reduce_w(H, idx, np.arange(nx), w_op, len(plan.axes))
@@ -393,3 +398,95 @@ def min_exit_dp(plan: KernelPlan, lattices: Lattices | None, horizon: int, *, w_
         value[t] = np.where(keep, np.clip(X[rows, best], 0.0, 1.0), 1.0)
         policy[t] = best
     return policy, value
+
+
+# ----------------------------------------------------------------------------- branch and bound over wide ŵ windows
+
+#: samples per window at the first level of :func:`_bnb_reduce`
+BNB_SAMPLES = 8
+#: the branch and bound returns the extremum to within this (rounding of the pruning test)
+BNB_TOL = 1e-13
+#: max |z φ(z)| (at z = 1): bounds the second derivative of Φ((e - μ)/σ) in μ by this / σ²
+_ZPHI = 0.24197072451914337
+
+
+def _bnb_applies(plan: KernelPlan, idx: _Index) -> bool:
+    """1-D plan with a lattice per x̂ and wide ŵ windows: branch and bound beats one table per x̂."""
+    if len(plan.axes) != 1 or plan.x_shared or idx.window is None or plan.axes[0].sigma <= 0:
+        return False
+    a, k = plan.axes[0], idx.window[0][2]
+    return BNB_SAMPLES * 4 < k and plan.shape[2] * (BNB_SAMPLES + 40 * 16) * (a.count + 1) < a.L
+
+
+def _values_at(a: Any, ix: np.ndarray, t: np.ndarray, v: np.ndarray, vs: float) -> np.ndarray:
+    """Q-values at lattice positions ``t`` (row 0) of x̂ ``ix`` (arrays): cell masses as :meth:`AxisPlan.lattice`."""
+    from scipy.special import ndtr
+
+    from .mdp import cell_mass, lower_mass, upper_mass
+
+    out = np.empty(t.size)
+    h, N, Q = a.h, a.count, a.Q
+    js = Q * np.arange(N + 1)
+    blk = max(1, GATHER_FLOATS // (4 * (N + 1)))
+    for s in range(0, t.size, blk):
+        mu0 = (a.x_base[ix[s:s + blk]] + float(a.u_base[0])) + float(a.w_base[0])
+        d = (a.lo - mu0 - a.span * h)[:, None] + (t[s:s + blk, None] + js[None, :]) * h
+        z = d / a.sigma
+        w = ndtr(-np.abs(z))
+        C = cell_mass(z[:, :-1], z[:, 1:], w[:, :-1], w[:, 1:])
+        S = lower_mass(z[:, 0], w[:, 0]) + upper_mass(z[:, -1], w[:, -1])
+        out[s:s + blk] = C @ v + vs * S
+    return out
+
+
+def _interior_bound(fl: np.ndarray, fr: np.ndarray, n: np.ndarray, M: float) -> np.ndarray:
+    """Lower bound of F at the interior integers of [0, n] given F(0), F(n) and |F''| ≤ M.
+
+    ``F(d) ≥ q(d) = fl + (fr - fl) d / n - (M / 2) d (n - d)`` (convex in d): its minimum over [1, n - 1].
+    """
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ds = np.where(M > 0, n / 2 - (fr - fl) / (M * n), np.where(fr > fl, 1.0, n - 1))
+    d = np.clip(np.nan_to_num(ds, nan=1.0, posinf=n - 1, neginf=1.0), 1.0, np.maximum(n - 1, 1.0))
+    return fl + (fr - fl) * d / n - 0.5 * M * d * (n - d)
+
+
+def _bnb_reduce(plan: KernelPlan, idx: _Index, v_ext: np.ndarray, op: str) -> np.ndarray:
+    """``op`` over the ŵ window of every (x̂, ν̂) by branch and bound on the positions (exact to BNB_TOL).
+
+    The Q-value is ``g(μ) = v_s + Σ_k c_k Φ((e_k - μ)/σ)`` with ``c = -diff([v_s, v, v_s])``, so
+    ``|g''| ≤ Σ|c_k| · max|zφ(z)| / σ²``: an interval of positions whose sampled ends are worse than the
+    best value found by more than that curvature allowance holds no better point and is dropped;
+    the others are halved until every surviving point is evaluated. All (x̂, ν̂) advance together.
+    """
+    a = plan.axes[0]
+    nx, _, nu, _ = plan.shape
+    N = a.count
+    v, vs = np.asarray(v_ext[:N], dtype=float), float(v_ext[N])
+    sgn = 1.0 if op == "min" else -1.0
+    start, step, k = idx.window[0]
+    c = np.diff(np.concatenate([[vs], v, [vs]]))
+    M = float(np.abs(c).sum()) * _ZPHI / a.sigma**2 * (step * a.h) ** 2  # |F''| per AP index, squared
+    top = ((idx.base_x[:, None] + idx.base_u0[None, :]) - start).reshape(-1)  # AP index i at top - step i
+    npb = top.size
+    samples = np.unique(np.linspace(0, k - 1, min(k, BNB_SAMPLES)).round().astype(np.int64))
+    prob = np.repeat(np.arange(npb), samples.size)
+    ii = np.tile(samples, npb)
+    f = sgn * _values_at(a, prob // nu, top[prob] - step * ii, v, vs)
+    best = f.reshape(npb, -1).min(axis=1)
+    F = f.reshape(npb, -1)
+    pr = np.repeat(np.arange(npb), samples.size - 1)
+    lo, hi = np.tile(samples[:-1], npb), np.tile(samples[1:], npb)
+    flo, fhi = F[:, :-1].reshape(-1), F[:, 1:].reshape(-1)
+    while lo.size:
+        lb = _interior_bound(flo, fhi, (hi - lo).astype(float), M)
+        keep = (hi - lo > 1) & (lb < best[pr] - BNB_TOL)
+        pr, lo, hi, flo, fhi = pr[keep], lo[keep], hi[keep], flo[keep], fhi[keep]
+        if not lo.size:
+            break
+        mid = (lo + hi) // 2
+        fm = sgn * _values_at(a, pr // nu, top[pr] - step * mid, v, vs)
+        np.minimum.at(best, pr, fm)
+        pr = np.concatenate([pr, pr])
+        lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])
+        flo, fhi = np.concatenate([flo, fm]), np.concatenate([fm, fhi])
+    return (sgn * best).reshape(nx, nu)
