@@ -87,6 +87,15 @@ def _case(spec, box: np.ndarray, out: dict, T: int | None = None) -> None:
     out.update(worst_exit_max=float(ex.max()), safety_full_max=float(val[0].max()),
                safety_safe_max=float(val_s[0].max()), closed_loop_exit_min=float(cl[0].min()),
                min_exit_min=float(vm[0].min()), init_cell=ix0)
+    if not plan.x_shared:  # spot check of the reduction against the full position table at 3 states
+        v = np.append(ex, 1.0)
+        X = L.reduced_q(plan, lat, v, w_op="max")
+        diffs = []
+        for ix in (0, plan.shape[0] // 2, plan.shape[0] - 1):
+            H = L.position_table(plan, L.lattice_of(plan, lat, ix), v)
+            diffs.append(float(np.abs(L._reduce_w(H, L._index(plan, None), np.array([ix]), "max", len(plan.axes))[0]
+                                      - X[ix]).max()))
+        out["check_vs_table_max_abs"] = max(diffs)
     if ix0 is not None:
         out.update(worst_exit_x0=float(ex[ix0]), safety_full_x0=float(val[0][ix0]), safety_safe_x0=float(val_s[0][ix0]),
                    closed_loop_exit_x0=float(cl[0][ix0]), min_exit_x0=float(vm[0][ix0]))

@@ -418,8 +418,11 @@ def _bnb_applies(plan: KernelPlan, idx: _Index) -> bool:
     return BNB_SAMPLES * 4 < k and plan.shape[2] * (BNB_SAMPLES + 40 * 16) * (a.count + 1) < a.L
 
 
-def _values_at(a: Any, ix: np.ndarray, t: np.ndarray, v: np.ndarray, vs: float) -> np.ndarray:
-    """Q-values at lattice positions ``t`` (row 0) of x̂ ``ix`` (arrays): cell masses as :meth:`AxisPlan.lattice`."""
+def _values_at(a: Any, ix: np.ndarray, iu: np.ndarray, t: np.ndarray, v: np.ndarray, vs: float) -> np.ndarray:
+    """Q-values at positions ``t`` of the lattice row of (x̂ ``ix``, ν̂ ``iu``) (arrays; ŵ shared, ``w_outer`` False).
+
+    Cell masses exactly as :meth:`AxisPlan.lattice` computes them.
+    """
     from scipy.special import ndtr
 
     from .mdp import cell_mass, lower_mass, upper_mass
@@ -429,7 +432,8 @@ def _values_at(a: Any, ix: np.ndarray, t: np.ndarray, v: np.ndarray, vs: float) 
     js = Q * np.arange(N + 1)
     blk = max(1, GATHER_FLOATS // (4 * (N + 1)))
     for s in range(0, t.size, blk):
-        mu0 = (a.x_base[ix[s:s + blk]] + float(a.u_base[0])) + float(a.w_base[0])
+        bu = a.u_base[iu[s:s + blk]] if a.u_outer else float(a.u_base[0])
+        mu0 = (a.x_base[ix[s:s + blk]] + bu) + float(a.w_base[0])
         d = (a.lo - mu0 - a.span * h)[:, None] + (t[s:s + blk, None] + js[None, :]) * h
         z = d / a.sigma
         w = ndtr(-np.abs(z))
@@ -466,12 +470,12 @@ def _bnb_reduce(plan: KernelPlan, idx: _Index, v_ext: np.ndarray, op: str) -> np
     start, step, k = idx.window[0]
     c = np.diff(np.concatenate([[vs], v, [vs]]))
     M = float(np.abs(c).sum()) * _ZPHI / a.sigma**2 * (step * a.h) ** 2  # |F''| per AP index, squared
-    top = ((idx.base_x[:, None] + idx.base_u0[None, :]) - start).reshape(-1)  # AP index i at top - step i
+    top = (a.span - a.x_off[:, None] - a.u_off[None, :] - start).reshape(-1)  # AP index i at top - step i
     npb = top.size
     samples = np.unique(np.linspace(0, k - 1, min(k, BNB_SAMPLES)).round().astype(np.int64))
     prob = np.repeat(np.arange(npb), samples.size)
     ii = np.tile(samples, npb)
-    f = sgn * _values_at(a, prob // nu, top[prob] - step * ii, v, vs)
+    f = sgn * _values_at(a, prob // nu, prob % nu, top[prob] - step * ii, v, vs)
     best = f.reshape(npb, -1).min(axis=1)
     F = f.reshape(npb, -1)
     pr = np.repeat(np.arange(npb), samples.size - 1)
@@ -484,7 +488,7 @@ def _bnb_reduce(plan: KernelPlan, idx: _Index, v_ext: np.ndarray, op: str) -> np
         if not lo.size:
             break
         mid = (lo + hi) // 2
-        fm = sgn * _values_at(a, pr // nu, top[pr] - step * mid, v, vs)
+        fm = sgn * _values_at(a, pr // nu, pr % nu, top[pr] - step * mid, v, vs)
         np.minimum.at(best, pr, fm)
         pr = np.concatenate([pr, pr])
         lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])

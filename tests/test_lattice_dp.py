@@ -203,3 +203,53 @@ class _Rows:
 
     def __init__(self, mdp):
         self.shape, self.blocks, self.dense = mdp.shape, mdp.blocks, mdp.dense
+
+
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
+@given(specs_1d(), st.integers(0, 2**31))
+def test_branch_and_bound_equals_table(monkeypatch, text, seed):
+    """The branch and bound over ŵ windows (forced wherever it applies) against the dense DP."""
+    rng = np.random.default_rng(seed)
+    monkeypatch.setattr(L, "BNB_SAMPLES", 2)
+    monkeypatch.setattr(L, "_bnb_applies", lambda plan, idx: (len(plan.axes) == 1 and not plan.x_shared
+                                                              and idx.window is not None))
+    _bnb_against_dense(cfabs.lift(parse_spec(text)).subsystems, rng)
+
+
+@pytest.mark.parametrize("name", ["motivating-example", "case1-unstabilizable"])
+def test_branch_and_bound_on_shipped_specs(monkeypatch, name):
+    monkeypatch.setattr(L, "BNB_SAMPLES", 4)
+    calls = []
+    real = L._bnb_reduce
+    monkeypatch.setattr(L, "_bnb_reduce", lambda *a: calls.append(1) or real(*a))
+    monkeypatch.setattr(L, "_bnb_applies", lambda plan, idx: (len(plan.axes) == 1 and not plan.x_shared
+                                                              and idx.window is not None))
+    _bnb_against_dense(cfabs.lift(cfabs.load_spec(SPECS / f"{name}.yaml")).subsystems[:2], np.random.default_rng(5))
+    assert calls
+
+
+def _bnb_against_dense(subsystems, rng):
+    for aux in subsystems:
+        plan = make_plan(aux)
+        P = build_abstraction(aux, "dense").dense()
+        nx, nw = P.shape[:2]
+        wm = np.zeros(nw, dtype=bool)
+        wm[rng.integers(nw):] = True
+        for op in ("min", "max"):
+            for m in (None, wm):
+                for v in (np.sort(rng.random(nx + 1)), np.append(np.linspace(1, 0, nx) ** 2, 1.0), rng.random(nx + 1)):
+                    np.testing.assert_allclose(L.reduced_q(plan, None, v, w_op=op, w_mask=m), _brute(P, v, m, op),
+                                               rtol=0, atol=ATOL)
+
+
+def test_interior_bound_is_a_lower_bound():
+    """The curvature bound against F = M/2 d² shifted (|F''| = M exactly) and against a sampled sine."""
+    n = np.array([10.0])
+    for M, a in ((0.5, 3.0), (0.0, 0.0), (2.0, -4.0)):
+        F = 0.5 * M * (np.arange(11) - a) ** 2
+        lb = L._interior_bound(F[:1], F[-1:], n, M)
+        assert lb[0] <= F[1:-1].min() + 1e-15
+    d = np.arange(0, 101, dtype=float)
+    F = np.sin(d / 7.0)  # |F''| ≤ 1/49
+    lb = L._interior_bound(F[:1], F[-1:], np.array([100.0]), 1 / 49)
+    assert lb[0] <= F[1:-1].min()
