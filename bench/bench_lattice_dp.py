@@ -2,7 +2,7 @@
 
 Usage::
 
-    .venv/bin/python bench/bench_lattice_dp.py [--case all|ring|robot|node500] [--json]
+    .venv/bin/python bench/bench_lattice_dp.py [--case all|ring|robot|node500] [--baseline]
 
 Cases (each in a fresh process; peak RSS from resource.getrusage):
 
@@ -101,12 +101,16 @@ def _case(spec, box: np.ndarray, out: dict, T: int | None = None) -> None:
                    closed_loop_exit_x0=float(cl[0][ix0]), min_exit_x0=float(vm[0][ix0]))
 
 
-def run_case(name: str) -> dict:
+def run_case(name: str, baseline: bool = False) -> dict:
     out: dict = {"case": name}
     t = time.perf_counter()
     if name == "ring":
         spec = cfabs.load_spec(ROOT / "specs" / "traffic-ring-50.yaml")
         _case(spec, shrink_box(np.array([[-np.inf, 20.0]]), float(spec.epsilon)), out)
+        if baseline:  # today's path: SubsystemMDP.q_values (1-D lattice correlation, full Q table per step)
+            from cfabs.abstract import build_abstraction, sink_reachability
+            mdp = build_abstraction(cfabs.lift(spec).subsystems[0])
+            _timed(out, "baseline_sink_reachability", lambda: sink_reachability(mdp, int(spec.horizon)))
     elif name == "robot":
         spec = cfabs.parse_spec(ROBOT)
         _case(spec, np.array([[-0.8, 0.8], [-0.8, 0.8]]), out, T=10)
@@ -123,15 +127,17 @@ def run_case(name: str) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--case", default="all")
+    ap.add_argument("--baseline", action="store_true", help="also time today's streamed exit DP (ring)")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     if args.child:
-        print(json.dumps(run_case(args.case)))
+        print(json.dumps(run_case(args.case, args.baseline)))
         return
     cases = ["ring", "robot", "node500"] if args.case == "all" else [args.case]
     results = []
     for c in cases:
-        p = subprocess.run([sys.executable, __file__, "--case", c, "--child"], capture_output=True, text=True)
+        cmd = [sys.executable, __file__, "--case", c, "--child"] + (["--baseline"] if args.baseline else [])
+        p = subprocess.run(cmd, capture_output=True, text=True)
         if p.returncode:
             results.append({"case": c, "error": p.stderr[-2000:]})
         else:

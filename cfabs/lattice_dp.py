@@ -494,3 +494,32 @@ def _bnb_reduce(plan: KernelPlan, idx: _Index, v_ext: np.ndarray, op: str) -> np
         lo, hi = np.concatenate([lo, mid]), np.concatenate([mid, hi])
         flo, fhi = np.concatenate([flo, fm]), np.concatenate([fm, fhi])
     return (sgn * best).reshape(nx, nu)
+
+
+def transition(plan: KernelPlan, ix: int, iw: int, iu: int) -> np.ndarray:
+    """One row ``T(· | x̂_ix, ŵ_iw, ν̂_iu)`` (n_x + 1, sink last) straight from the plan, no lattice held.
+
+    N_d + 1 edge CDFs per axis, each computed exactly as :meth:`AxisPlan.lattice` computes that lattice
+    point, so the row is bit-identical to the stored format's (for sampling, e.g. ``simulate``).
+    """
+    from scipy.special import ndtr
+
+    from .mdp import cell_mass, lower_mass, upper_mass
+
+    per, outs = [], []
+    for a in plan.axes:
+        bx = float(a.x_base[ix]) if a.x_outer else float(a.x_base[0])
+        bu = float(a.u_base[iu]) if a.u_outer else float(a.u_base[0])
+        bw = float(a.w_base[iw]) if a.w_outer else float(a.w_base[0])
+        mu0 = np.array([[bx + bu + bw]])
+        t0 = a.span - int(a.x_off[ix]) - int(a.u_off[iu]) - int(a.w_off[iw])
+        d = (a.lo - mu0 - a.span * a.h) + (t0 + a.Q * np.arange(a.count + 1))[None, :] * a.h
+        z = (d / a.sigma if a.sigma > 0 else np.where(d >= 0, np.inf, -np.inf))[0]
+        w = ndtr(-np.abs(z))
+        per.append(cell_mass(z[:-1], z[1:], w[:-1], w[1:]))
+        outs.append(float(lower_mass(z[:1], w[:1])[0] + upper_mass(z[-1:], w[-1:])[0]))
+    p = per[0]
+    for m in per[1:]:
+        p = np.outer(p, m).ravel()
+    sink = outs[0] if len(outs) == 1 else float(-np.expm1(np.sum(np.log1p(-np.array(outs)))))
+    return np.concatenate([p, [sink]])

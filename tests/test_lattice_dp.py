@@ -104,7 +104,9 @@ def _check_all(aux, rng, monkeypatch, factor):
     P = mdp.dense()
     nx, nw, nu, nxp = P.shape
     v = rng.random(nxp)
-    np.testing.assert_allclose(L.q_values(plan, None, v), stream_q_values(mdp, v), rtol=0, atol=ATOL)
+    q0 = stream_q_values(mdp, v)
+    for method in ("auto", "direct", "fft"):
+        np.testing.assert_allclose(L.q_values(plan, None, v, method=method), q0, rtol=0, atol=ATOL)
     wm = rng.random(nw) < 0.6
     wm[rng.integers(nw)] = True
     for op in ("min", "max"):
@@ -253,3 +255,17 @@ def test_interior_bound_is_a_lower_bound():
     F = np.sin(d / 7.0)  # |F''| ≤ 1/49
     lb = L._interior_bound(F[:1], F[-1:], np.array([100.0]), 1 / 49)
     assert lb[0] <= F[1:-1].min()
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.one_of(specs_1d(), specs_2d()), st.integers(0, 2**31))
+def test_transition_from_plan_is_bit_identical(text, seed):
+    rng = np.random.default_rng(seed)
+    for aux in cfabs.lift(parse_spec(text)).subsystems:
+        plan = make_plan(aux)
+        if not isinstance(plan, cfabs.mdp.KernelPlan):
+            continue
+        mdp = build_abstraction(aux)
+        for _ in range(5):
+            ix, iw, iu = (int(rng.integers(n)) for n in mdp.shape[:3])
+            np.testing.assert_array_equal(L.transition(plan, ix, iw, iu), mdp.transition(ix, iw, iu))
