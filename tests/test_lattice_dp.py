@@ -269,3 +269,21 @@ def test_transition_from_plan_is_bit_identical(text, seed):
         for _ in range(5):
             ix, iw, iu = (int(rng.integers(n)) for n in mdp.shape[:3])
             np.testing.assert_array_equal(L.transition(plan, ix, iw, iu), mdp.transition(ix, iw, iu))
+
+
+def test_nonlinear_network_small_grid_matches_streamed_dp(monkeypatch):
+    """The 500-node network's structure (nonlinear x̂ term, exact internal lattice, Q = 2495) at 80 nodes, δ = 0.1."""
+    text = (SPECS / "nonlinear-complete-500.yaml").read_text().replace("count: 500", "count: 80")
+    text = text.replace("state: 0.005", "state: 0.1")
+    aux = cfabs.lift(parse_spec(text)).subsystems[0]
+    plan = make_plan(aux)
+    assert not plan.x_shared and L._index(plan, None).window is not None
+    monkeypatch.setattr(L, "BNB_SAMPLES", 4)
+    monkeypatch.setattr(L, "_bnb_applies", lambda plan, idx: True)
+    mdp = build_abstraction(aux, "dense")
+    T = 5
+    np.testing.assert_allclose(L.worst_case_exit(plan, None, T), sink_reachability(mdp, T), rtol=0, atol=ATOL)
+    safe = np.abs(mdp.states[:, 0] - 1.0) <= 0.75
+    pol0, val0 = streamed_safety_dp(mdp, safe, T)
+    pol1, val1 = L.safety_dp(plan, None, safe, T)
+    np.testing.assert_allclose(val1, val0, rtol=0, atol=ATOL)
