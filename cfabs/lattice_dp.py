@@ -20,6 +20,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
+from .errors import AbstractionError
 from .mdp import KernelPlan
 
 #: elements of the (x̂ chunk, ŵ, ν̂) gather table held at once
@@ -51,7 +52,8 @@ def from_mdp(mdp: Any) -> tuple[KernelPlan, Lattices]:
     backend = getattr(mdp, "_backend", None)
     plan = getattr(backend, "plan", None)
     if getattr(mdp, "format", None) != "lattice" or not isinstance(plan, KernelPlan):
-        raise TypeError(f"{mdp!r} is not a lattice-format MDP with a KernelPlan")
+        raise AbstractionError(f"expected a lattice-format MDP with a product-noise KernelPlan, found {mdp!r}; "
+                               "use the streamed DP (cfabs.dp) for other formats and correlated noise")
     return plan, backend.arrays
 
 
@@ -269,7 +271,8 @@ def _mask(mask: np.ndarray | None, n: int, what: str) -> np.ndarray | None:
         return None
     m = np.asarray(mask, dtype=bool).reshape(n)
     if not m.any():
-        raise ValueError(f"{what} is empty: the adversary has no internal input to choose")
+        raise AbstractionError(f"{what} selects no internal input (expected at least one of {n}); "
+                               "the adversary needs a choice: pass None for all of W̃'s grid")
     return m
 
 
@@ -310,7 +313,7 @@ def safety_dp(plan: KernelPlan, lattices: Lattices | None, safe_mask: np.ndarray
     nx, nw = plan.shape[0], plan.shape[1]
     T = int(horizon)
     if T < 1:
-        raise ValueError(f"the horizon must be at least 1, found {T}")
+        raise AbstractionError(f"the horizon must be at least 1, found {T}")
     safe = np.asarray(safe_mask, dtype=bool).reshape(nx)
     idx = _index(plan, _mask(internal_mask, nw, "internal_mask"))
     value = np.empty((T + 1, nx))
@@ -346,11 +349,11 @@ def closed_loop_exit(plan: KernelPlan, lattices: Lattices | None, policy: np.nda
     pol = np.asarray(policy, dtype=np.int64)
     T = int(horizon) if horizon is not None else (pol.shape[0] if pol.ndim == 2 else None)
     if T is None:
-        raise ValueError("give the horizon for a stationary policy")
+        raise AbstractionError("a stationary policy (one input per state, or one input) needs horizon=T")
     pol = np.broadcast_to(pol if pol.ndim == 2 else pol.reshape(1, -1) if pol.ndim == 1 else pol.reshape(1, 1),
                           (pol.shape[0] if pol.ndim == 2 else T, nx))
     if pol.shape[0] < T or pol.min() < 0 or pol.max() >= nu:
-        raise ValueError(f"policy of shape {pol.shape} with inputs in [{pol.min()}, {pol.max()}] does not cover "
+        raise AbstractionError(f"policy of shape {pol.shape} with inputs in [{pol.min()}, {pol.max()}] does not cover "
                          f"T = {T} steps of {nx} states with {nu} inputs")
     idx = _index(plan, _mask(w_mask, nw, "w_mask"))
     e = np.zeros((T + 1, nx))
@@ -382,7 +385,7 @@ def min_exit_dp(plan: KernelPlan, lattices: Lattices | None, horizon: int, *, w_
     nx, nw = plan.shape[0], plan.shape[1]
     T = int(horizon)
     if T < 1:
-        raise ValueError(f"the horizon must be at least 1, found {T}")
+        raise AbstractionError(f"the horizon must be at least 1, found {T}")
     keep = np.ones(nx, dtype=bool) if avoid_mask is None else np.asarray(avoid_mask, dtype=bool).reshape(nx)
     idx = _index(plan, _mask(w_mask, nw, "w_mask"))
     value = np.empty((T + 1, nx))

@@ -13,6 +13,7 @@ import cfabs
 from cfabs import lattice_dp as L
 from cfabs.abstract import build_abstraction, sink_reachability
 from cfabs.dp import stream_q_values
+from cfabs.errors import AbstractionError
 from cfabs.mdp import make_plan
 from cfabs.spec import parse_spec
 from cfabs.synthesize import safety_dp as streamed_safety_dp
@@ -287,3 +288,17 @@ def test_nonlinear_network_small_grid_matches_streamed_dp(monkeypatch):
     pol0, val0 = streamed_safety_dp(mdp, safe, T)
     pol1, val1 = L.safety_dp(plan, None, safe, T)
     np.testing.assert_allclose(val1, val0, rtol=0, atol=ATOL)
+
+
+def test_lattices_read_from_disk(tmp_path):
+    """from_mdp on a directory written by write_abstraction (lattices read row by row with pread)."""
+    from cfabs.abstract import load_abstraction, write_abstraction
+
+    spec = cfabs.load_spec(SPECS / "motivating-example.yaml")
+    write_abstraction(spec, tmp_path / "m", format="lattice", workers=1)
+    ab = load_abstraction(tmp_path / "m")
+    for mdp in ab.values():
+        plan, lat = L.from_mdp(mdp)
+        np.testing.assert_allclose(L.worst_case_exit(plan, lat, 3), sink_reachability(mdp, 3), rtol=0, atol=ATOL)
+    with pytest.raises(AbstractionError):
+        L.from_mdp(build_abstraction(cfabs.lift(spec).subsystems[0], "dense"))
