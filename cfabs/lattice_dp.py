@@ -6,6 +6,8 @@ position is a separable correlation of the value vector with the lattices (FFT o
 model), one 1-D pass per axis; the sink adds ``v_sink (1 - Π_d (1 - S_d))`` exactly as the rows do.
 The min over ŵ (max for exits) is a sliding-window extremum over the ŵ offsets when these form a box
 of arithmetic progressions, else a chunked gather; the choice over ν̂ reads an (n_x, n_u) table.
+1-D plans with a lattice per x̂ and wide ŵ windows (the 500-node network) use a branch and bound on
+the positions with a curvature bound instead of whole lattices (:func:`_bnb_reduce`).
 Public DPs: :func:`worst_case_exit`, :func:`safety_dp`, :func:`closed_loop_exit`, :func:`min_exit_dp`.
 """
 
