@@ -32,7 +32,8 @@ sys.path.insert(0, str(ROOT))
 import cfabs  # noqa: E402
 from cfabs import lattice_dp as L  # noqa: E402
 from cfabs.mdp import make_plan  # noqa: E402
-from cfabs.synthesize import _initial_cell, internal_mask, safe_cells, safe_internal_boxes, shrink_box  # noqa: E402
+from cfabs.safety import internal_mask, safe_cells, safe_internal_boxes, shrink_box  # noqa: E402
+from cfabs.synthesize import _initial_cell  # noqa: E402
 
 ROBOT = """
 version: 1
@@ -108,7 +109,7 @@ def run_case(name: str, baseline: bool = False) -> dict:
         spec = cfabs.load_spec(ROOT / "specs" / "traffic-ring-50.yaml")
         _case(spec, shrink_box(np.array([[-np.inf, 20.0]]), float(spec.epsilon)), out)
         if baseline:  # today's path: SubsystemMDP.q_values (1-D lattice correlation, full Q table per step)
-            from cfabs.abstract import build_abstraction, sink_reachability
+            from cfabs.store import build_abstraction, sink_reachability
             mdp = build_abstraction(cfabs.lift(spec).subsystems[0])
             _timed(out, "baseline_sink_reachability", lambda: sink_reachability(mdp, int(spec.horizon)))
     elif name == "robot":

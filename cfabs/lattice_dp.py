@@ -50,7 +50,7 @@ def lattice_of(plan: KernelPlan, lattices: Lattices | None, ix: int) -> list[tup
 
 
 def from_mdp(mdp: Any) -> tuple[KernelPlan, Lattices]:
-    """(plan, stored lattices) of a lattice-format :class:`cfabs.abstract.SubsystemMDP` (read-only access)."""
+    """(plan, stored lattices) of a lattice-format :class:`cfabs.store.SubsystemMDP` (read-only access)."""
     backend = getattr(mdp, "_backend", None)
     plan = getattr(backend, "plan", None)
     if getattr(mdp, "format", None) != "lattice" or not isinstance(plan, KernelPlan):
@@ -300,7 +300,7 @@ def worst_case_exit(plan: KernelPlan, lattices: Lattices | None, horizon: int, *
 def safety_dp(plan: KernelPlan, lattices: Lattices | None, safe_mask: np.ndarray, horizon: int, *,
               internal_mask: np.ndarray | None = None, tie_tol: float = 1e-12, method: str = "auto",
               progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Max-min safety DP (convention 9) as :func:`cfabs.synthesize.safety_dp`, from the lattice.
+    """Max-min safety DP (convention 9) as :func:`cfabs.dp.safety_dp`, from the lattice.
 
     ``V_T = 1_S``, ``V_t = 1_S · max_ν̂ min_{ŵ ∈ mask} Σ P V_{t+1}`` (sink value 0). Ties: the first
     ν̂ whose value is within ``tie_tol`` of the maximum (``tie_tol = 0`` is np.argmax's first maximiser;

@@ -11,12 +11,12 @@ from hypothesis import strategies as st
 
 import cfabs
 from cfabs import lattice_dp as L
-from cfabs.abstract import build_abstraction, sink_reachability
+from cfabs.dp import safety_dp as streamed_safety_dp
 from cfabs.dp import stream_q_values
 from cfabs.errors import AbstractionError
 from cfabs.mdp import make_plan
 from cfabs.spec import parse_spec
-from cfabs.synthesize import safety_dp as streamed_safety_dp
+from cfabs.store import build_abstraction, sink_reachability
 
 ATOL = 1e-12
 
@@ -202,10 +202,15 @@ def test_shipped_specs_match_streamed_dp(name, subs):
 
 
 class _Rows:
-    """The MDP seen only through its rows (forces the streamed path of synthesize.safety_dp)."""
+    """The MDP seen only through its rows (forces the streamed path of cfabs.dp.safety_dp)."""
+
+    format, error_bound, truncation = "dense", 0.0, 0.0
 
     def __init__(self, mdp):
         self.shape, self.blocks, self.dense = mdp.shape, mdp.blocks, mdp.dense
+
+    def q_values(self, v_ext, max_bytes=2**27):
+        return stream_q_values(self, v_ext, max_bytes)
 
 
 @settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture])
@@ -292,7 +297,7 @@ def test_nonlinear_network_small_grid_matches_streamed_dp(monkeypatch):
 
 def test_lattices_read_from_disk(tmp_path):
     """from_mdp on a directory written by write_abstraction (lattices read row by row with pread)."""
-    from cfabs.abstract import load_abstraction, write_abstraction
+    from cfabs.store import load_abstraction, write_abstraction
 
     spec = cfabs.load_spec(SPECS / "motivating-example.yaml")
     write_abstraction(spec, tmp_path / "m", format="lattice", workers=1)
