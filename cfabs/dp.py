@@ -75,6 +75,8 @@ def worst_case_exit(abstraction: MDP, horizon: int, max_bytes: int = DEFAULT_BLO
     ndarray
         v_horizon, one value per abstract state.
     """
+    if int(horizon) < 0:
+        raise UsageError(f"the horizon must be at least 0, found {horizon}", "horizon")
     nx = abstraction.shape[0]
     v = np.zeros(nx + 1)
     v[nx] = 1.0  # the sink is absorbing and counts as exited
@@ -95,6 +97,8 @@ def robust_q_values(abstraction: MDP, v_ext: np.ndarray, max_bytes: int = DEFAUL
     :func:`q_values` (memory O(n_x · n_w · n_u) besides one block).
     ``w_mask`` (bool, n_w) restricts the adversary to some internal inputs (default: all).
     """
+    if w_mask is not None and not np.any(w_mask):
+        raise UsageError("the adversary has no internal input to choose (empty w_mask)", "w_mask")
     q = q_values(abstraction, v_ext, max_bytes)
     return (q if w_mask is None else q[:, w_mask]).min(axis=1)
 

@@ -27,6 +27,8 @@ if TYPE_CHECKING:
 QMAX = 10**6
 #: a lattice term is accepted when every mean is within this many σ of its lattice position
 POSITION_TOL = 1e-13
+#: roundings between the given float data and one standardised cell edge (generous; AxisPlan.error_bound)
+ROUNDING_OPS = 8
 #: largest lattice (floats, all bases of one x̂ together) a plan may choose
 LATTICE_MAX_FLOATS = 2**24
 
@@ -154,10 +156,20 @@ class AxisPlan:
 
     @property
     def error_bound(self) -> float:
-        """Bound on the change of any entry caused by lattice positions (each edge moves ≤ residual)."""
+        """Bound on |computed − ``eq:trans_prob``| of any 1-D mass: lattice positions plus rounding.
+
+        Each edge moves by at most ``residual`` (lattice positions) plus the rounding of forming
+        ``d = lo − μ − span·h + t·h`` (at most ``ROUNDING_OPS`` roundings of magnitude ≤ scale);
+        a mass is Φ at two edges (slope ≤ 1/√(2π) per σ) plus ndtr's own error (≤ 4 eps).
+        σ = 0 masses are indicators decided by comparisons: exact (0) without residual.
+        """
         if self.sigma == 0:
             return 0.0 if self.residual == 0 else math.inf
-        return 2.0 * self.residual / (self.sigma * math.sqrt(2 * math.pi))
+        eps = float(np.finfo(float).eps)
+        scale = (abs(self.lo) + float(np.max(np.abs(self.x_base), initial=0.0)) + float(np.max(np.abs(self.u_base), initial=0.0))
+                 + float(np.max(np.abs(self.w_base), initial=0.0)) + self.L * self.h)
+        shift = self.residual + ROUNDING_OPS * eps * scale
+        return 2.0 * shift / (self.sigma * math.sqrt(2 * math.pi)) + 4.0 * eps
 
     def lattice(self, ix: int | None) -> tuple[np.ndarray, np.ndarray]:
         """Cell masses C (nb_u * nb_w, L) and outside masses S (nb_u * nb_w, span + 1) for x̂ index ``ix``.
@@ -173,8 +185,10 @@ class AxisPlan:
         d = (self.lo - mu0 - self.span * h) + np.arange(self.L) * h
         if self.sigma > 0:
             z = d / self.sigma
-        else:
-            z = np.where(d >= 0, np.inf, -np.inf)
+        else:  # no noise: the grid's cell rule (BoxGrid.cells), [e_k, e_k+1), the last cell closed at hi
+            z = np.where(d > 0, np.inf, -np.inf)
+            hi = self.lo + self.count * self.width
+            z[:, -1] = np.where(d[:, -1] >= -1e-12 * max(1.0, abs(hi)), np.inf, -np.inf)  # span 0: the top edge
         Q, NQ, sp = self.Q, self.count * self.Q, self.span
         v = ndtr(-np.abs(z))
         C = np.zeros_like(z)
@@ -242,6 +256,8 @@ def plan_axis(lo: float, width: float, count: int, sigma: float,
     """
     tol = POSITION_TOL * sigma if sigma > 0 else 0.0
     terms = {"x": _detect(tx, width, tol), "u": _detect(tu, width, tol), "w": _detect(tw, width, tol)}
+    if sigma == 0:  # no shared lattice: every base keeps its own edges, so its top edge can be closed (AxisPlan.lattice)
+        terms = {k: _Term(t.values, None, None, math.inf) for k, t in terms.items()}
     sizes = {"x": tx.size, "u": tu.size, "w": tw.size}
     lat = {k: (t.q, t.num) for k, t in terms.items() if t.q is not None and t.num is not None}  # lattice terms
     best: tuple[int, list[str], int, int] | None = None

@@ -151,8 +151,6 @@ def test_worst_case_exit_in_unit_interval_and_monotone_in_horizon(seed, shape, T
     assert np.all(fixed <= v + 1e-14)
 
 
-@pytest.mark.xfail(strict=True, reason="worst_case_exit accepts a negative horizon and silently returns exit "
-                   "probability 0 (range(-1) is empty); safety_dp refuses horizon < 1 with UsageError")
 def test_worst_case_exit_negative_horizon_is_a_usage_error():
     P = random_mdp(np.random.default_rng(0), 2, 1, 1)
     with pytest.raises(UsageError):
@@ -269,8 +267,6 @@ def test_safety_dp_refuses_empty_internal_mask_and_wrong_sizes():
         safety_dp(DenseMDP(P), safe, 2, internal_mask=np.ones(3, dtype=bool))
 
 
-@pytest.mark.xfail(strict=True, reason="robust_q_values with an all-False w_mask raises numpy's bare ValueError "
-                   "('zero-size array to reduction operation'), not UsageError as safety_dp does")
 def test_robust_q_values_empty_mask_is_a_usage_error():
     P = random_mdp(np.random.default_rng(0), 2, 2, 1)
     with pytest.raises(UsageError):

@@ -226,7 +226,7 @@ def test_1d_all_lattice_strided_path():
     assert isinstance(plan, KernelPlan)
     a = plan.axes[0]
     assert not (a.x_outer or a.u_outer or a.w_outer) and a.flat_steps() is not None
-    assert plan.error_bound <= 1e-15
+    assert plan.axes[0].residual == 0.0 and plan.error_bound <= 1e-12  # exact positions: the rounding allowance only
     P = _check_rows_against_scipy(aux, plan)
     np.testing.assert_allclose(P.sum(-1), 1.0, rtol=0, atol=1e-14)
 
@@ -394,9 +394,6 @@ def _exact_masses(lo: float, delta: float, count: int, sigma: float, *terms: flo
     return np.where(z[1:] <= 0, ndtr(z[1:]) - ndtr(z[:-1]), ndtr(-z[:-1]) - ndtr(-z[1:]))
 
 
-@pytest.mark.xfail(strict=True, reason="KernelPlan/AxisPlan.error_bound covers lattice position residuals only, "
-                   "not the floating-point rounding of the edge positions (~eps·|x|/σ): error_bound 0 while the "
-                   "deviation from eq:trans_prob at the given float data is ~5e-15")
 def test_axis_error_bound_covers_rounding_of_edges():
     lo, delta, count, sigma = -0.5945213888358902, 0.8478849870002003, 5, 0.05
     tx = lo + delta / 2 * np.array([1, 12, 1, 7, -2, 5])
@@ -439,9 +436,6 @@ def test_far_means_go_to_the_sink_last_and_zero_noise_off_edges():
         np.testing.assert_array_equal(P0[ix, iw, iu], _one_hot_by_grid(aux0, ix, iw, iu), err_msg=str((ix, iu)))
 
 
-@pytest.mark.xfail(strict=True, reason="σ = 0 (R = 0 passes the spec): a mean exactly on a cell edge goes to the "
-                   "cell below (d = e - μ >= 0 gives z = +inf), a mean exactly at lo goes to the sink, while "
-                   "BoxGrid.index_of puts interior edges in the cell above and keeps lo (and hi) inside the state set")
 def test_zero_noise_edges_follow_the_grid_cell_rule():
     # x̂ = 0.25, 0.75; means x̂ + u hit lo = 0, the interior edge 0.5 and hi = 1
     aux = make_aux([[1.0]], lo=[0.0], widths=[0.5], counts=[2], cov=[[0.0]], B=[[1.0]], inputs=[-0.25, 0.25])

@@ -144,8 +144,11 @@ def test_closed_form_constant_input():
         np.testing.assert_allclose(g.value[t], np.where(safe, p_star ** (T - t), 0.0), rtol=0, atol=1e-12)
     assert np.all(g.policy[:, safe] == int(np.argmax(stay)))
     np.testing.assert_allclose(g.inputs[:, 0], us, rtol=0, atol=1e-12)
-    assert r.subsystems["s"].initial_value == pytest.approx(p_star ** T, abs=1e-12)
-    assert r.network_value == pytest.approx(p_star ** T, abs=1e-12)
+    # the reported value is lowered by T (n_x + 1) e for the MDP's per-entry error bound e (rounding only here)
+    e = _in_memory(spec)["s"].error_bound
+    assert 0.0 < e < 1e-12 and g.error_correction == pytest.approx(T * 21 * e, rel=1e-12)
+    assert r.subsystems["s"].initial_value == pytest.approx(p_star ** T - T * 21 * e, abs=1e-12)
+    assert r.network_value == pytest.approx(p_star ** T - T * 21 * e, abs=1e-12)
 
 
 class _Fake:
