@@ -24,7 +24,7 @@ import cfabs
 from cfabs.certify import apply_certificates, certify
 from cfabs.cli import app
 from cfabs.simulate import EventCheck, SimulationInputError, clopper_pearson, load_policies, simulate
-from cfabs.specfile import dump_spec
+from cfabs.spec import dump_spec
 
 SPECS = Path(__file__).resolve().parents[1] / "specs"
 
@@ -204,9 +204,8 @@ def test_policy_errors(certified, tmp_path):
 
 
 def test_initial_state_outside_is_a_spec_error():
-    s = scalar_spec(0.0, 0.3, (-0.5, 0.5), 0.25, 0.75, 3, 0.1)
-    with pytest.raises(cfabs.SpecError, match="outside"):
-        simulate(s, runs=10, compute_bound=False)
+    with pytest.raises(cfabs.SpecError, match="outside"):  # refused when the spec is parsed (issue 13)
+        simulate(scalar_spec(0.0, 0.3, (-0.5, 0.5), 0.25, 0.75, 3, 0.1), runs=10, compute_bound=False)
 
 
 def test_nonlinear_network_runs():

@@ -16,7 +16,7 @@ import scipy.io
 import scipy.sparse
 
 import cfabs
-from cfabs.yaml_source import format_path
+from cfabs.spec import format_path
 
 SPECS = Path(__file__).resolve().parents[1] / "specs"
 
@@ -324,7 +324,7 @@ def test_pi_must_be_positive(kit, value):
     (("initial_state",), "x", ("initial_state",), "valid number"),
     (("subsystems", 0, "count"), 0, ("subsystems", 0, "count"), "greater than or equal to 1"),
     (("network", "mu"), -1.0, ("network", "mu"), "positive"),
-    (("network", "mu"), [1.0, "x"], ("network", "mu", 1), "unable to parse string"),
+    (("network", "mu"), [1.0, "x"], ("network", "mu", 1), "valid number"),
     (("network", "mu_bar"), 1.5, ("network", "mu_bar"), "(0, 1)"),
     (("subsystems", 0, "grid", "internal"), "exactly", ("subsystems", 0, "grid", "internal"), "\"exact\""),
     (("subsystems", 0, "nonlinear"), {"E": 1.0, "F": 1.0, "phi": "sin", "slope": [1.0, 0.0]},

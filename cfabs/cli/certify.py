@@ -11,8 +11,7 @@ from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
 from ..errors import CertificateError
-from ..spec import load_spec
-from ..specfile import write_spec_atomic
+from ..spec import load_spec, write_spec_atomic
 from .render import fmt_num, print_json, stdout_console, styled
 
 

@@ -1,0 +1,74 @@
+"""Pydantic validation errors as located spec issues (YAML path, line:column, hints for unknown keys)."""
+
+from __future__ import annotations
+
+import difflib
+from typing import Any
+
+from pydantic import ValidationError
+
+from ..errors import SpecIssue
+from .model import Certificate, Coupling, Grid, InputPoints, Network, Nonlinear, Sets, SpecModel, Subsystem
+from .yaml_source import SourceMap, format_path
+
+
+def _yaml_loc(loc: tuple[Any, ...], data: Any) -> tuple[Any, ...]:
+    """``loc`` without pydantic's union-branch tags (``int``, ``list[float]``, ``InputPoints``), which are no YAML keys."""
+    out: list[Any] = []
+    node = data
+    for part in loc:
+        if (isinstance(node, dict) and part in node) or (isinstance(node, list) and isinstance(part, int) and 0 <= part < len(node)):
+            out.append(part)
+            node = node[part]
+    return tuple(out)
+
+
+def pydantic_issues(exc: ValidationError, data: Any, smap: SourceMap) -> list[SpecIssue]:
+    """One located :class:`SpecIssue` per pydantic error, with YAML paths and hints for unknown keys."""
+    issues = []
+    errors = exc.errors()
+    for err in errors:
+        loc = tuple(err["loc"])
+        kind = err["type"]
+        loc = _yaml_loc(loc[:-1], data) + loc[-1:] if kind == "missing" else _yaml_loc(loc, data)
+        shallow = kind == "is_instance_of" or (kind.endswith("_type") and isinstance(err.get("input"), (list, dict)))
+        if shallow and any(e is not err and _yaml_loc(tuple(e["loc"]), data)[:len(loc)] == loc for e in errors):
+            continue  # a scalar branch of a union (e.g. grid.input, network.mu) when the other branch explains the problem
+        msg = err["msg"]
+        if msg.startswith("Value error, "):
+            msg = msg[len("Value error, "):]
+        if kind == "extra_forbidden":
+            parent = _model_for(loc[:-1], data)
+            key = str(loc[-1])
+            hint = difflib.get_close_matches(key, parent, n=1, cutoff=0.5) if parent else []
+            msg = f"unknown key {key!r}" + (f"; did you mean {hint[0]!r}?" if hint else "")
+            if parent:
+                msg += f" (allowed: {', '.join(parent)})"
+            line, col = smap.locate(loc, key=True)
+        elif kind == "missing":
+            msg = "required key is missing"
+            line, col = smap.locate(loc[:-1])
+        else:
+            if "input" in err and kind not in ("value_error",) and not isinstance(err["input"], (dict, list)):
+                msg += f", found {err['input']!r}"
+            line, col = smap.locate(loc)
+        issues.append(SpecIssue(format_path(loc), msg, line, col))
+    return issues
+
+
+_FIELDS: dict[str, list[str]] = {
+    "": list(SpecModel.model_fields),
+    "subsystems": list(Subsystem.model_fields),
+    "nonlinear": list(Nonlinear.model_fields),
+    "sets": list(Sets.model_fields),
+    "grid": list(Grid.model_fields),
+    "certificate": list(Certificate.model_fields),
+    "coupling": list(Coupling.model_fields),
+    "network": list(Network.model_fields),
+    "input": list(InputPoints.model_fields),
+}
+
+
+def _model_for(loc: tuple[Any, ...], data: Any) -> list[str]:
+    names = [p for p in loc if isinstance(p, str)]
+    return _FIELDS.get(names[-1] if names else "", [])

@@ -1,0 +1,327 @@
+"""The typed spec (version 1): pydantic models of the file and the validated, expanded :class:`Spec`.
+
+Every model is strict (no string-to-number or boolean-to-number coercion) and
+forbids unknown keys. :class:`Spec` is frozen: it is built once, by
+:func:`cfabs.spec.load.parse_spec`, from pieces computed beforehand.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import re
+from dataclasses import dataclass, field
+from pathlib import Path as FsPath
+from typing import Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator
+
+from ..errors import SpecIssue
+from .fields import describe, is_number, parse_box, parse_matrix, parse_widths
+from .types import FloatArray
+from .yaml_source import Path, SourceMap, format_path
+
+#: Longest subsystem name (it becomes part of file names).
+MAX_NAME_LENGTH = 100
+_SAFE_NAME = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9_.-]*")
+
+
+class _Model(BaseModel):
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True, frozen=True, strict=True)
+
+
+class Nonlinear(_Model):
+    """``x+ = A x + E phi(F x) + B u + D w + R noise`` (``Eq_58a``)."""
+
+    E: FloatArray
+    F: FloatArray
+    phi: Literal["sin", "cos", "tanh", "atan", "sigmoid", "relu"]
+    slope: tuple[float, float]
+
+    @field_validator("E", "F", mode="before")
+    @classmethod
+    def _matrices(cls, v: Any) -> FloatArray:
+        return parse_matrix(v)
+
+    @field_validator("slope", mode="before")
+    @classmethod
+    def _slope(cls, v: Any) -> tuple[float, float]:
+        if not (isinstance(v, list) and len(v) == 2 and all(is_number(x) for x in v)):
+            raise ValueError(f"expected a slope range [a, b] (b may be .inf), found {describe(v)}")
+        a, b = float(v[0]), float(v[1])
+        if not math.isfinite(a) or math.isnan(b) or b == -math.inf:
+            raise ValueError(f"a must be finite and b finite or .inf, found [{a}, {b}]")
+        if a > b:
+            raise ValueError(f"inverted slope range [{a}, {b}]; expected a <= b")
+        return (a, b)
+
+
+class Sets(_Model):
+    """Boxes: state set X_i, external input set U_i, declared internal set W_i."""
+
+    state: FloatArray
+    input: FloatArray | None = None
+    internal: FloatArray | None = None
+
+    @field_validator("state", "input", "internal", mode="before")
+    @classmethod
+    def _boxes(cls, v: Any) -> FloatArray | None:
+        return None if v is None else parse_box(v)
+
+
+class InputPoints(_Model):
+    """A finite external input set, one point per list entry."""
+
+    points: FloatArray
+
+    @field_validator("points", mode="before")
+    @classmethod
+    def _points(cls, v: Any) -> FloatArray:
+        return parse_matrix(v)
+
+
+class Grid(_Model):
+    """Cell widths: δ for states, θ for inputs, β for internal inputs (``Eq_9a``-``Eq_10a`` grids)."""
+
+    state: FloatArray
+    input: FloatArray | InputPoints | None = None
+    internal: FloatArray | Literal["exact"] | None = None
+
+    @field_validator("state", mode="before")
+    @classmethod
+    def _state(cls, v: Any) -> FloatArray:
+        return parse_widths(v)
+
+    @field_validator("input", mode="before")
+    @classmethod
+    def _input(cls, v: Any) -> Any:
+        if v is None or isinstance(v, (dict, InputPoints)):
+            return v
+        return parse_widths(v)
+
+    @field_validator("internal", mode="before")
+    @classmethod
+    def _internal(cls, v: Any) -> Any:
+        if v is None or v == "exact":
+            return v
+        if isinstance(v, str):
+            raise ValueError(f"expected a cell width or \"exact\", found {v!r}")
+        return parse_widths(v)
+
+
+class Certificate(_Model):
+    """A candidate storage-function certificate (``Eq_7a`` with ``Eq_888a``/``Eq_88a``)."""
+
+    Mtilde: FloatArray
+    K: FloatArray | None = None
+    kappa_hat: float
+    pi: float = Field(gt=0)
+    X11: FloatArray
+    X12: FloatArray
+    X22: FloatArray
+
+    @field_validator("Mtilde", "K", "X11", "X12", "X22", mode="before")
+    @classmethod
+    def _matrices(cls, v: Any) -> FloatArray | None:
+        return None if v is None else parse_matrix(v)
+
+    @field_validator("kappa_hat")
+    @classmethod
+    def _kappa(cls, v: float) -> float:
+        if not 0.0 < v < 1.0:
+            raise ValueError(f"kappa_hat must lie in (0, 1), found {v}")
+        return v
+
+
+class Subsystem(_Model):
+    """One subsystem ``x+ = A x + [E phi(F x)] + B u + D w + R noise``."""
+
+    name: str = Field(min_length=1)
+    count: int = Field(default=1, ge=1)
+    A: FloatArray
+    B: FloatArray | None = None
+    D: FloatArray
+    R: FloatArray
+    nonlinear: Nonlinear | None = None
+    sets: Sets
+    grid: Grid
+    certificate: Certificate | None = None
+
+    @field_validator("A", "B", "D", "R", mode="before")
+    @classmethod
+    def _matrices(cls, v: Any) -> FloatArray | None:
+        return None if v is None else parse_matrix(v)
+
+    @field_validator("name")
+    @classmethod
+    def _name(cls, v: str) -> str:
+        if len(v) > MAX_NAME_LENGTH or not _SAFE_NAME.fullmatch(v):
+            raise ValueError(f"subsystem name {v[:40]!r}{'...' if len(v) > 40 else ''} is not safe as a file name; use at most "
+                             f"{MAX_NAME_LENGTH} letters, digits, '_', '-' and '.', not starting with '.'")
+        return v
+
+    @property
+    def n(self) -> int:
+        return int(self.A.shape[0])
+
+    @property
+    def m(self) -> int:
+        return 0 if self.B is None else int(self.B.shape[1])
+
+    @property
+    def p(self) -> int:
+        return int(self.D.shape[1])
+
+
+class Network(_Model):
+    """Compositional weights μ_i (``eq:V_comp``) and μ̄ (``Con111``)."""
+
+    mu: float | list[float] | None = None
+    mu_bar: float | None = None
+
+    @field_validator("mu")
+    @classmethod
+    def _mu(cls, v: Any) -> Any:
+        vals = [v] if is_number(v) else (v or [])
+        if any(not (math.isfinite(x) and x > 0) for x in vals):
+            raise ValueError(f"mu must be positive and finite, found {v}")
+        return v
+
+    @field_validator("mu_bar")
+    @classmethod
+    def _mu_bar(cls, v: Any) -> Any:
+        if v is not None and not 0.0 < v < 1.0:
+            raise ValueError(f"mu_bar must lie in (0, 1), found {v}")
+        return v
+
+
+class Coupling(_Model):
+    """``w = G x`` (``interconnection constraint original``)."""
+
+    G: Any
+
+    @field_validator("G", mode="before")
+    @classmethod
+    def _g(cls, v: Any) -> Any:
+        if isinstance(v, dict):
+            keys = set(v)
+            if keys == {"file"}:
+                if not isinstance(v["file"], str):
+                    raise ValueError(f"file must be a path string, found {describe(v['file'])}")
+                return v
+            if keys == {"ring"}:
+                ring = v["ring"]
+                if not (isinstance(ring, dict) and set(ring) <= {"gain"} and is_number(ring.get("gain", 1.0))):
+                    raise ValueError("ring expects {gain: <number>}, e.g. {ring: {gain: 1.0}}")
+                return {"ring": {"gain": float(ring.get("gain", 1.0))}}
+            if keys == {"laplacian"}:
+                lap = v["laplacian"]
+                graphs = ("complete", "cycle", "path", "star")
+                if not (isinstance(lap, dict) and set(lap) == {"graph", "tau"} and lap["graph"] in graphs and is_number(lap["tau"])):
+                    raise ValueError(f"laplacian expects {{graph: one of {list(graphs)}, tau: <number>}}, found {v['laplacian']!r}")
+                return {"laplacian": {"graph": lap["graph"], "tau": float(lap["tau"])}}
+            hint = difflib.get_close_matches(next(iter(keys), ""), ["file", "ring", "laplacian"], n=1)
+            raise ValueError(
+                "expected a dense matrix, {file: ...}, {ring: {gain: ...}} or {laplacian: {graph: ..., tau: ...}}, "
+                f"found keys {sorted(keys)}" + (f"; did you mean {hint[0]!r}?" if hint else "")
+            )
+        return parse_matrix(v)
+
+
+class SpecModel(_Model):
+    """The whole spec file, version 1."""
+
+    version: Literal[1]
+    name: str = Field(min_length=1)
+    M: int | Literal["auto"]
+    max_M: int = Field(default=10, ge=1)
+    horizon: int = Field(ge=1)
+    epsilon: float = Field(gt=0)
+    initial_state: float | list[float]
+    subsystems: list[Subsystem] = Field(min_length=1)
+    coupling: Coupling
+    network: Network | None = None
+
+    @field_validator("version", mode="before")
+    @classmethod
+    def _version(cls, v: Any) -> int:
+        if type(v) is not int or v != 1:
+            raise ValueError(f"expected version: 1, found {describe(v)}")
+        return v
+
+    @field_validator("M")
+    @classmethod
+    def _m(cls, v: Any) -> Any:
+        if isinstance(v, int) and v < 1:
+            raise ValueError(f"M must be an integer >= 1 or \"auto\", found {v}")
+        return v
+
+
+@dataclass(frozen=True, eq=False)
+class Spec:
+    """A validated spec with ``count:`` expanded and the coupling matrix built.
+
+    Attributes
+    ----------
+    model : SpecModel
+        The validated model as written in the file.
+    subsystems : list of Subsystem
+        The expanded subsystems, in network order.
+    origin : list of int
+        For each expanded subsystem, its index in ``model.subsystems``.
+    G : ndarray
+        Dense coupling matrix, shape (sum p_i, sum n_i).
+    initial_state : ndarray
+        Length sum n_i.
+    """
+
+    model: SpecModel
+    subsystems: list[Subsystem]
+    origin: list[int]
+    G: FloatArray
+    initial_state: FloatArray
+    source: FsPath | None = None
+    text_hash: str = ""
+    source_map: SourceMap = field(default_factory=SourceMap)
+
+    @property
+    def name(self) -> str:
+        return self.model.name
+
+    @property
+    def M(self) -> int | str:
+        return self.model.M
+
+    @property
+    def horizon(self) -> int:
+        return self.model.horizon
+
+    @property
+    def epsilon(self) -> float:
+        return self.model.epsilon
+
+    @property
+    def N(self) -> int:
+        return len(self.subsystems)
+
+    @property
+    def mu(self) -> FloatArray | None:
+        net = self.model.network
+        if net is None or net.mu is None:
+            return None
+        return np.broadcast_to(np.asarray(net.mu, dtype=float), (self.N,)).copy()
+
+    @property
+    def mu_bar(self) -> float | None:
+        net = self.model.network
+        return None if net is None else net.mu_bar
+
+    def issue(self, path: Path, message: str) -> SpecIssue:
+        """A :class:`SpecIssue` positioned at ``path`` in this spec's file."""
+        line, col = self.source_map.locate(path)
+        return SpecIssue(format_path(path), message, line, col)
+
+    def path_of(self, i: int, *rest: str | int) -> Path:
+        """YAML path of field ``rest`` of expanded subsystem ``i``."""
+        return ("subsystems", self.origin[i], *rest)

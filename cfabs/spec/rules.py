@@ -1,0 +1,161 @@
+"""Cross-field rules of one subsystem: shapes against each other, grids against boxes, slopes, certificates.
+
+Each rule returns located :class:`SpecIssue` objects through an ``Issue``
+factory (YAML path, message) so that the rules need no :class:`Spec`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from ..errors import SpecIssue
+from ..nonlinear import true_slope_range
+from .model import InputPoints, Subsystem
+from .types import FloatArray
+from .yaml_source import Path
+
+Issue = Callable[[Path, str], SpecIssue]
+MValue = int | str
+
+
+def shape_of(arr: FloatArray | None) -> str:
+    """``"n x m"`` or ``"absent"``."""
+    return "absent" if arr is None else f"{arr.shape[0]}x{arr.shape[1]}"
+
+
+def cell_counts(widths: FloatArray, box: FloatArray) -> FloatArray:
+    """Cells per dimension, (hi - lo) / width, as floats (nothing allocated per cell)."""
+    return np.asarray((box[:, 1] - box[:, 0]) / widths, dtype=float)
+
+
+def widths_fit(widths: FloatArray, box: FloatArray) -> tuple[bool, FloatArray]:
+    """Whether every width divides its interval (to 1e-9 relative), and the cell counts."""
+    counts = cell_counts(widths, box)
+    ok = np.abs(counts - np.round(counts)) <= 1e-9 * np.maximum(1.0, counts)
+    return bool(np.all(ok & (np.round(counts) >= 1))), counts
+
+
+def _dynamics_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None], out: list[SpecIssue], top: Issue) -> None:
+    n = s.A.shape[0]
+    if s.A.shape[1] != n:
+        bad(("A",), f"A must be square (n x n), found {shape_of(s.A)}")
+    if s.B is not None and s.B.shape[0] != n:
+        bad(("B",), f"B must have n = {n} rows (n x m), found {shape_of(s.B)}")
+    if s.D.shape[0] != n:
+        bad(("D",), f"D must have n = {n} rows (n x p), found {shape_of(s.D)}")
+    if s.R.shape[0] != n:
+        bad(("R",), f"R must have n = {n} rows (n x r), found {shape_of(s.R)}")
+    if s.nonlinear is not None:
+        nl = s.nonlinear
+        q = nl.E.shape[1]
+        if nl.E.shape[0] != n:
+            bad(("nonlinear", "E"), f"E must be n x q with n = {n}, found {shape_of(nl.E)}")
+        if nl.F.shape != (q, n):
+            bad(("nonlinear", "F"), f"F must be q x n = {q}x{n} (q from E), found {shape_of(nl.F)}")
+        ta, tb = true_slope_range(nl.phi)
+        a, b = nl.slope
+        if not (a <= ta and b >= tb):
+            bad(("nonlinear", "slope"),
+                f"declared slope range [{a}, {b}] does not contain the true slope range [{ta}, {tb}] of {nl.phi}; "
+                f"declare [{ta}, {tb}] or wider")
+        if M != 1:
+            out.append(top(("M",), f"subsystem {s.name!r} is nonlinear, which needs M = 1 (the slope-restricted "
+                                   f"construction Eq_88a is one-step), found M = {M}"))
+
+
+def _set_issues(s: Subsystem, bad: Callable[[Path, str], None]) -> None:
+    n, m = s.A.shape[0], s.m
+    if s.sets.state.shape[0] != n:
+        bad(("sets", "state"), f"state box needs one [lo, hi] per state dimension: expected {n}, found {s.sets.state.shape[0]}")
+    if m and s.sets.input is None:
+        bad(("sets",), f"sets.input is required because B has m = {m} input(s)")
+    if s.sets.input is not None and s.sets.input.shape[0] != m:
+        bad(("sets", "input"), f"input box needs one [lo, hi] per input: expected m = {m}, found {s.sets.input.shape[0]}")
+    if s.sets.internal is not None and s.sets.internal.shape[0] != s.p:
+        bad(("sets", "internal"), f"internal box needs one [lo, hi] per internal input: expected p = {s.p}, found {s.sets.internal.shape[0]}")
+
+
+def _input_grid_issues(s: Subsystem, bad: Callable[[Path, str], None]) -> None:
+    g, m = s.grid, s.m
+    if m and g.input is None:
+        bad(("grid",), f"grid.input is required because B has m = {m} input(s)")
+    if isinstance(g.input, InputPoints):
+        pts = g.input.points
+        if pts.shape[1] != m:
+            bad(("grid", "input", "points"), f"each input point needs m = {m} coordinates, found {pts.shape[1]}")
+        elif s.sets.input is not None and s.sets.input.shape[0] == m:
+            box = s.sets.input
+            outside = np.any((pts < box[:, 0]) | (pts > box[:, 1]), axis=1)
+            if outside.any():
+                bad(("grid", "input", "points"), f"point {pts[np.argmax(outside)].tolist()} lies outside the input box {box.tolist()}")
+    elif g.input is not None:
+        if g.input.size not in (1, m):
+            bad(("grid", "input"), f"expected one width or {m} widths, found {g.input.size}")
+        elif s.sets.input is not None and s.sets.input.shape[0] == m:
+            ok, counts = widths_fit(np.broadcast_to(g.input, (m,)), s.sets.input)
+            if not ok:
+                bad(("grid", "input"), f"cell width {g.input.tolist()} does not divide the input box {s.sets.input.tolist()} "
+                                       f"(that gives {np.round(counts, 6).tolist()} cells); choose a width that divides hi - lo")
+
+
+def _grid_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None]) -> None:
+    g, n = s.grid, s.A.shape[0]
+    if g.state.size not in (1, n):
+        bad(("grid", "state"), f"expected one width or {n} widths, found {g.state.size}")
+    elif s.sets.state.shape[0] == n:
+        ok, counts = widths_fit(np.broadcast_to(g.state, (n,)), s.sets.state)
+        if not ok:
+            bad(("grid", "state"), f"cell width {g.state.tolist()} does not divide the state box {s.sets.state.tolist()} "
+                                   f"(that gives {np.round(counts, 6).tolist()} cells); choose a width that divides hi - lo")
+    _input_grid_issues(s, bad)
+    p_aux = s.p if M == 1 else n
+    if isinstance(g.internal, np.ndarray) and isinstance(M, int) and g.internal.size not in (1, p_aux):
+        bad(("grid", "internal"), f"expected one width or {p_aux} widths (internal inputs of the auxiliary subsystem), found {g.internal.size}")
+
+
+def _symmetric(arr: FloatArray) -> bool:
+    return bool(np.allclose(arr, arr.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(arr).max()))))
+
+
+def _certificate_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None]) -> None:
+    c = s.certificate
+    if c is None:
+        return
+    n, m = s.A.shape[0], s.m
+    p_aux = s.p if M == 1 else n
+    if c.Mtilde.shape != (n, n):
+        bad(("certificate", "Mtilde"), f"Mtilde must be n x n = {n}x{n}, found {shape_of(c.Mtilde)}")
+    elif not _symmetric(c.Mtilde):
+        bad(("certificate", "Mtilde"), "Mtilde must be symmetric")
+    else:
+        lmin = float(np.linalg.eigvalsh(c.Mtilde).min())
+        if lmin <= 0:
+            bad(("certificate", "Mtilde"), f"Mtilde must be positive definite, found smallest eigenvalue {lmin:.6g}")
+    if c.K is not None and c.K.shape != (m, n):
+        bad(("certificate", "K"), f"K must be m x n = {m}x{n}, found {shape_of(c.K)}"
+                                  + ("; this subsystem has no input, so omit K" if m == 0 else ""))
+    if isinstance(M, int):
+        for key, shape in (("X11", (p_aux, p_aux)), ("X12", (p_aux, n)), ("X22", (n, n))):
+            arr: FloatArray = getattr(c, key)
+            if arr.shape != shape:
+                bad(("certificate", key), f"{key} must be {shape[0]}x{shape[1]} (p' = {p_aux} internal inputs "
+                                          f"of the auxiliary subsystem for M = {M}, n = {n}), found {shape_of(arr)}")
+            elif key != "X12" and not _symmetric(arr):
+                bad(("certificate", key), f"{key} must be symmetric")
+
+
+def subsystem_issues(k: int, s: Subsystem, M: MValue, issue: Issue) -> list[SpecIssue]:
+    """Every cross-field problem of ``subsystems[k]`` (shapes, sets, grids, certificate) for this ``M``."""
+    out: list[SpecIssue] = []
+    base: Path = ("subsystems", k)
+
+    def bad(rel: Path, msg: str) -> None:
+        out.append(issue(base + rel, msg))
+
+    _dynamics_issues(s, M, bad, out, issue)
+    _set_issues(s, bad)
+    _grid_issues(s, M, bad)
+    _certificate_issues(s, M, bad)
+    return out

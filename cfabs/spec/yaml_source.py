@@ -1,0 +1,248 @@
+"""Read YAML while remembering where every value sits in the file, refusing what a spec never needs.
+
+PyYAML's composer keeps marks on nodes, so we compose once, build the plain
+Python data from the same nodes, and keep a table from YAML path to position.
+The loader is hardened against hostile input: explicit tags, merge keys,
+recursive aliases, nesting deeper than a cap and alias expansion beyond a node
+budget ("billion laughs") are located :class:`SpecError` issues. Booleans follow
+YAML 1.2 (only ``true``/``false``; ``yes``/``no``/``on``/``off`` stay strings).
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+import yaml
+from yaml.composer import Composer
+from yaml.constructor import SafeConstructor
+from yaml.events import AliasEvent
+from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
+from yaml.parser import Parser
+from yaml.reader import Reader
+from yaml.resolver import Resolver
+from yaml.scanner import Scanner
+
+from ..errors import SpecError, SpecIssue
+
+Path = tuple[str | int, ...]
+Position = tuple[int | None, int | None]
+
+_BOOL_TAG = "tag:yaml.org,2002:bool"
+_MERGE_TAG = "tag:yaml.org,2002:merge"
+
+
+@dataclass
+class SourceMap:
+    """Positions (1-based line, column) of values and mapping keys by YAML path."""
+
+    values: dict[Path, tuple[int, int]] = field(default_factory=dict)
+    keys: dict[Path, tuple[int, int]] = field(default_factory=dict)
+
+    def locate(self, path: Path, *, key: bool = False) -> Position:
+        """Position of ``path`` or of its longest known prefix."""
+        p = tuple(path)
+        if key and p in self.keys:
+            return self.keys[p]
+        while p:
+            if p in self.values:
+                return self.values[p]
+            p = p[:-1]
+        return self.values.get((), (None, None))
+
+
+def format_path(path: Path) -> str:
+    """``('subsystems', 0, 'A')`` -> ``subsystems[0].A``."""
+    out = ""
+    for part in path:
+        if isinstance(part, int):
+            out += f"[{part}]"
+        else:
+            out += ("." if out else "") + str(part)
+    return out
+
+
+class _Resolver(Resolver):
+    """PyYAML's resolver with YAML 1.2 booleans (no ``yes``/``no``/``on``/``off``)."""
+
+    yaml_implicit_resolvers = {
+        ch: [(tag, rx) for tag, rx in rules if tag != _BOOL_TAG] for ch, rules in Resolver.yaml_implicit_resolvers.items()
+    }
+
+
+_Resolver.add_implicit_resolver(_BOOL_TAG, re.compile(r"^(?:true|True|TRUE|false|False|FALSE)$"), list("tTfF"))
+
+
+class _Refused(yaml.MarkedYAMLError):
+    """A YAML construct a spec never needs, at its mark."""
+
+
+class _Loader(Reader, Scanner, Parser, Composer, SafeConstructor, _Resolver):
+    """A safe loader whose composer refuses explicit tags and nesting deeper than ``max_depth``."""
+
+    def __init__(self, text: str, max_depth: int) -> None:
+        Reader.__init__(self, text)
+        Scanner.__init__(self)
+        Parser.__init__(self)
+        Composer.__init__(self)
+        SafeConstructor.__init__(self)
+        _Resolver.__init__(self)
+        self.max_depth = max_depth
+        self.depth = 0
+
+    def compose_node(self, parent: Node | None, index: Any) -> Node | None:
+        event = self.peek_event()  # type: ignore[no-untyped-call]
+        if not isinstance(event, AliasEvent):
+            tag = getattr(event, "tag", None)
+            if tag is not None and tag != "!":
+                raise _Refused(problem=f"explicit YAML tags such as {tag!r} are not allowed in a spec; write a plain value",
+                               problem_mark=event.start_mark)
+        self.depth += 1
+        try:
+            if self.depth > self.max_depth:
+                raise _Refused(problem=f"nesting deeper than {self.max_depth} levels; a spec needs at most about 8",
+                               problem_mark=event.start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self.depth -= 1
+
+
+def _mark(node: Node) -> tuple[int, int]:
+    return node.start_mark.line + 1, node.start_mark.column + 1
+
+
+def _reader_position(text: str, exc: yaml.reader.ReaderError) -> tuple[int, int]:
+    pos = max(0, int(exc.position))
+    line = text.count("\n", 0, pos) + 1
+    return line, pos - (text.rfind("\n", 0, pos) + 1) + 1
+
+
+def _compose(text: str, source: str | None, max_depth: int) -> Node | None:
+    """The node graph of ``text``; every YAML problem becomes a located :class:`SpecError`."""
+    try:
+        loader = _Loader(text, max_depth)
+        try:
+            return loader.get_single_node()
+        finally:
+            loader.dispose()
+    except yaml.reader.ReaderError as exc:
+        rline, rcol = _reader_position(text, exc)
+        msg = f"character {exc.character!r} is not allowed in YAML (control characters and NUL are refused)"
+        raise SpecError([SpecIssue("", msg, rline, rcol)], source) from None
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark or exc.context_mark
+        line: int | None = mark.line + 1 if mark else None
+        col: int | None = mark.column + 1 if mark else None
+        msg = f"malformed YAML: {exc.problem or exc}" if not isinstance(exc, _Refused) else str(exc.problem)
+        if exc.context:
+            msg += f" ({exc.context})"
+        raise SpecError([SpecIssue("", msg, line, col)], source) from None
+    except yaml.YAMLError as exc:
+        raise SpecError([SpecIssue("", f"malformed YAML: {exc}", 1, 1)], source) from None
+
+
+def _expanded_size(root: Node, max_nodes: int, max_depth: int) -> SpecIssue | None:
+    """None when ``root`` expands (aliases copied out) to at most ``max_nodes`` nodes within ``max_depth``."""
+    sizes: dict[int, int] = {}
+    busy: set[int] = set()
+
+    def size(node: Node, depth: int) -> int:
+        key = id(node)
+        if key in sizes:
+            return sizes[key]
+        if key in busy:
+            raise _Refused(problem="recursive alias: an anchor refers to itself", problem_mark=node.start_mark)
+        if depth > max_depth:
+            raise _Refused(problem=f"nesting deeper than {max_depth} levels once aliases are expanded", problem_mark=node.start_mark)
+        busy.add(key)
+        total = 1
+        if isinstance(node, SequenceNode):
+            children: list[Node] = list(node.value)
+        elif isinstance(node, MappingNode):
+            children = [n for pair in node.value for n in pair]
+        else:
+            children = []
+        for child in children:
+            total += size(child, depth + 1)
+            if total > max_nodes:
+                raise _Refused(problem=f"aliases expand to more than {max_nodes} YAML nodes (limit max_yaml_nodes); "
+                                       "write the values out or lift the limit", problem_mark=node.start_mark)
+        busy.discard(key)
+        sizes[key] = total
+        return total
+
+    try:
+        size(root, 1)
+    except _Refused as exc:
+        mark = exc.problem_mark
+        return SpecIssue("", str(exc.problem), mark.line + 1 if mark else None, mark.column + 1 if mark else None)
+    return None
+
+
+class _Builder:
+    """Plain data from a (size-checked) node graph, with positions and located problems."""
+
+    def __init__(self, constructor: SafeConstructor) -> None:
+        self.constructor = constructor
+        self.smap = SourceMap()
+        self.issues: list[SpecIssue] = []
+
+    def scalar(self, node: ScalarNode, path: Path) -> Any:
+        try:
+            return self.constructor.construct_object(node)
+        except (ValueError, TypeError, OverflowError, ArithmeticError, yaml.YAMLError) as exc:
+            line, col = _mark(node)
+            self.issues.append(SpecIssue(format_path(path), f"cannot read the value {node.value!r}: {exc}", line, col))
+            return None
+
+    def mapping(self, node: MappingNode, path: Path) -> dict[Any, Any]:
+        out: dict[Any, Any] = {}
+        for knode, vnode in node.value:
+            line, col = _mark(knode)
+            if knode.tag == _MERGE_TAG:
+                self.issues.append(SpecIssue(format_path(path), "merge keys (<<) are not supported; write the keys out", line, col))
+                continue
+            if not isinstance(knode, ScalarNode):
+                self.issues.append(SpecIssue(format_path(path), "a mapping key must be a plain name, found a list or mapping", line, col))
+                continue
+            key = self.scalar(knode, path)
+            kpath = path + (key if isinstance(key, (str, int)) else str(key),)
+            if key in out:
+                self.issues.append(SpecIssue(format_path(kpath), "duplicate key; each key may appear once", line, col))
+            self.smap.keys[kpath] = (line, col)
+            out[key] = self.build(vnode, kpath)
+        return out
+
+    def build(self, node: Node, path: Path) -> Any:
+        self.smap.values[path] = _mark(node)
+        if isinstance(node, MappingNode):
+            return self.mapping(node, path)
+        if isinstance(node, SequenceNode):
+            return [self.build(v, path + (i,)) for i, v in enumerate(node.value)]
+        assert isinstance(node, ScalarNode)
+        return self.scalar(node, path)
+
+
+def load_yaml(text: str, source: str | None = None, *, max_nodes: int = 1_000_000, max_depth: int = 32) -> tuple[Any, SourceMap]:
+    """Parse YAML text into plain data plus a :class:`SourceMap`.
+
+    Raises
+    ------
+    SpecError
+        For malformed YAML (with its line and column), for constructs a spec
+        never needs (tags, merge keys, recursive or exploding aliases, deep
+        nesting, control characters) and for duplicate keys, which PyYAML would
+        otherwise silently overwrite.
+    """
+    root = _compose(text, source, max_depth)
+    if root is None:
+        return None, SourceMap()
+    too_big = _expanded_size(root, max_nodes, max_depth)
+    if too_big is not None:
+        raise SpecError([too_big], source)
+    builder = _Builder(_Loader("", max_depth))
+    data = builder.build(root, ())
+    if builder.issues:
+        raise SpecError(builder.issues, source)
+    return data, builder.smap
