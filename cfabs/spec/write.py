@@ -44,7 +44,7 @@ def _represent_float(rep: RoundTripRepresenter, value: float) -> Any:
 def _yaml() -> YAML:
     y = YAML(typ="rt")
     y.preserve_quotes = True
-    y.width = 120
+    y.width = 200
     y.indent(mapping=2, sequence=4, offset=2)
     y.representer.add_representer(float, _represent_float)
     y.representer.add_representer(np.float64, lambda rep, v: _represent_float(rep, float(v)))
@@ -86,7 +86,9 @@ def _set_certificate(entry: CommentedMap, cert: dict[str, Any] | None) -> None:
     if cert is None:
         entry.pop("certificate", None)
     else:
-        entry["certificate"] = _update(entry.get("certificate"), cert)
+        target = _update(entry.get("certificate"), cert)
+        target.fa.set_block_style()  # one key per line: matrices are long
+        entry["certificate"] = target
 
 
 def _subsystem_entries(spec: Spec, raw_entries: list[Any]) -> list[Any] | None:
