@@ -367,3 +367,12 @@ def test_writer_keeps_another_mode_and_reads_with_pyyaml(tmp_path):
     data = yaml.safe_load(out.read_text())  # every float is a float for PyYAML too (1e-07 would be a string)
     assert isinstance(data["subsystems"][1]["certificate"]["X22"][0][0], float)
     assert dump_spec(load_spec(out), tmp_path).count("# written by cfabs certify") == 1
+
+
+@pytest.mark.parametrize("raw", ["{}", "{a: 1}", "[[1.0]]"])
+def test_a_union_field_given_the_wrong_container_still_reports(kit, raw):
+    """Found by the fuzzer: ``initial_state: {}`` fails both branches of ``float | list[float]``; neither may vanish."""
+    text = kit.text().replace("initial_state: 0.125", f"initial_state: {raw}")
+    err = spec_error(text)
+    assert err.issues and all(i.path.startswith("initial_state") for i in err.issues)
+    assert located(err, "valid").line == kit.pos(text, ("initial_state",))[0]

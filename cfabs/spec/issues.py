@@ -23,6 +23,20 @@ def _yaml_loc(loc: tuple[Any, ...], data: Any) -> tuple[Any, ...]:
     return tuple(out)
 
 
+def _explained_elsewhere(err: Any, loc: tuple[Any, ...], errors: list[Any], data: Any) -> bool:
+    """A branch of a union whose problem another error explains: the numpy branch (e.g. ``grid.input``) next to
+    any other, or a scalar branch given a list next to an error inside that list (e.g. ``network.mu[1]``)."""
+    kind = err["type"]
+    numpy_branch = kind == "is_instance_of"
+    if not (numpy_branch or (kind.endswith("_type") and isinstance(err.get("input"), (list, dict)))):
+        return False
+    for e in errors:
+        other = _yaml_loc(tuple(e["loc"]), data)
+        if e is not err and other[:len(loc)] == loc and (numpy_branch or len(other) > len(loc)):
+            return True
+    return False
+
+
 def pydantic_issues(exc: ValidationError, data: Any, smap: SourceMap) -> list[SpecIssue]:
     """One located :class:`SpecIssue` per pydantic error, with YAML paths and hints for unknown keys."""
     issues = []
@@ -31,9 +45,8 @@ def pydantic_issues(exc: ValidationError, data: Any, smap: SourceMap) -> list[Sp
         loc = tuple(err["loc"])
         kind = err["type"]
         loc = _yaml_loc(loc[:-1], data) + loc[-1:] if kind == "missing" else _yaml_loc(loc, data)
-        shallow = kind == "is_instance_of" or (kind.endswith("_type") and isinstance(err.get("input"), (list, dict)))
-        if shallow and any(e is not err and _yaml_loc(tuple(e["loc"]), data)[:len(loc)] == loc for e in errors):
-            continue  # a scalar branch of a union (e.g. grid.input, network.mu) when the other branch explains the problem
+        if _explained_elsewhere(err, loc, errors, data):
+            continue
         msg = err["msg"]
         if msg.startswith("Value error, "):
             msg = msg[len("Value error, "):]
@@ -53,6 +66,9 @@ def pydantic_issues(exc: ValidationError, data: Any, smap: SourceMap) -> list[Sp
                 msg += f", found {err['input']!r}"
             line, col = smap.locate(loc)
         issues.append(SpecIssue(format_path(loc), msg, line, col))
+    if not issues:  # never an error without a reason
+        issues = [SpecIssue(format_path(_yaml_loc(tuple(e["loc"]), data)), e["msg"], *smap.locate(_yaml_loc(tuple(e["loc"]), data)))
+                  for e in errors]
     return issues
 
 
