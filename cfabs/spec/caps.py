@@ -60,7 +60,7 @@ def model_cap_issues(model: SpecModel, limits: SpecLimits, issue: Issue) -> list
     """M, max_M, horizon and the number of subsystems against the caps (nothing is expanded yet)."""
     out: list[SpecIssue] = []
     if isinstance(model.M, int) and model.M > limits.max_M:
-        out.append(issue(("M",), f"M = {model.M} is over the limit max_M = {limits.max_M}; the M-step lifting grows with M^2 "
+        out.append(issue(("M",), f"M = {model.M} is over the limit max_M = {limits.max_M} "
                                  f"(choose M <= {limits.max_M} or {_LIFT})"))
     if model.max_M > limits.max_M:
         out.append(issue(("max_M",), f"max_M = {model.max_M} is over the limit max_M = {limits.max_M}; {_LIFT}"))
