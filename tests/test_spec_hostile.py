@@ -376,3 +376,20 @@ def test_a_union_field_given_the_wrong_container_still_reports(kit, raw):
     err = spec_error(text)
     assert err.issues and all(i.path.startswith("initial_state") for i in err.issues)
     assert located(err, "valid").line == kit.pos(text, ("initial_state",))[0]
+
+
+def test_coupling_file_over_the_cap_is_refused_before_reading(tmp_path, kit):
+    np.save(tmp_path / "big.npy", np.zeros((3, 4)))
+    np.save(tmp_path / "flat.npy", np.zeros(5))
+
+    def mod(d, name="big.npy"):
+        d["coupling"]["G"] = {"file": name}
+    path = tmp_path / "s.yaml"
+    path.write_text(kit.text(mod))
+    with pytest.raises(cfabs.SpecError, match="3x4 matrix has 12 entries, over the limit max_coupling_entries = 10"):
+        load_spec(path, limits=SpecLimits(max_coupling_entries=10))
+    with pytest.raises(cfabs.SpecError, match="must be \\(sum p_i\\) x \\(sum n_i\\) = 2x2, found 3x4"):
+        load_spec(path)
+    path.write_text(kit.text(lambda d: mod(d, "flat.npy")))
+    with pytest.raises(cfabs.SpecError, match="expected a 2-D matrix"):
+        load_spec(path)

@@ -60,9 +60,10 @@ def read_matrix_file(path: FsPath, max_entries: int | None = None) -> FloatArray
         arr = scipy.io.mmread(str(path))
         arr = arr.toarray() if hasattr(arr, "toarray") else np.asarray(arr)
     elif suffix == ".npy":
-        arr = np.load(path, allow_pickle=False, mmap_mode="r")
-        if arr.ndim == 2:
-            _check_entries(int(arr.shape[0]), int(arr.shape[1]), max_entries)
+        arr = np.load(path, allow_pickle=False, mmap_mode="r")  # the header only, until copied below
+        if arr.ndim != 2:
+            raise ValueError(f"expected a 2-D matrix, found shape {arr.shape}")
+        _check_entries(int(arr.shape[0]), int(arr.shape[1]), max_entries)
     elif suffix == ".csv":
         if max_entries is not None and path.stat().st_size > 64 * max_entries:
             raise ValueError(f"the file has {path.stat().st_size} bytes, more than max_coupling_entries = {max_entries} entries can need")
