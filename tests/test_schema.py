@@ -184,8 +184,6 @@ def test_random_structural_mutations_agree_with_check(path, validator):
     assert rejected >= 10  # the test exercised the schema
 
 
-@pytest.mark.xfail(strict=True, reason="known bug in the spec models (cfabs/spec.py, not this module): pydantic's lax "
-                   "mode takes YAML booleans for integers and floats (M: true is M = 1); the schema rejects them")
 @pytest.mark.parametrize("key", ["M", "horizon", "epsilon", "version"])
 def test_booleans_are_not_numbers(key, validator):
     data = yaml.safe_load(CASE1.read_text())
