@@ -246,6 +246,11 @@ def exact_internal_grid(G_rows: np.ndarray, state_grids: list[BoxGrid], max_poin
         vmin = float(np.sum(np.minimum(g * first[nz], g * last[nz])))
         vmax = float(np.sum(np.maximum(g * first[nz], g * last[nz])))
         step = h * float(deltas[0])
+        if not (step > 0 and math.isfinite(step) and math.isfinite(vmax - vmin)) or (vmax - vmin) / step > max_points:
+            raise ExactGridError(
+                f"internal dimension {r}: the exact image [{vmin:.6g}, {vmax:.6g}] has step {step:.3g}, which gives "
+                f"no finite lattice of at most {max_points:,} points; use a cell width for grid.internal instead"
+            )
         count = int(round((vmax - vmin) / step)) + 1
         if count > max_points:
             raise ExactGridError(

@@ -215,6 +215,11 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
         ps = ns
     wo = np.concatenate([[0], np.cumsum(ps)]).astype(int)
     covs = _noise_covariances(Phi, Rbar, xo, M)
+    if not (np.all(np.isfinite(G_aux)) and all(np.all(np.isfinite(A)) for A in A_aux)
+            and all(np.all(np.isfinite(c)) for c in covs)):
+        raise LiftingError([spec.issue(("M",), f"the {M}-step lifting overflows: (Ā + D̄G)^{M} or the aggregated noise "
+                                               "has entries beyond the floating-point range; rescale the model "
+                                               "(units of the states) or use a smaller M")], _src(spec))
     W_aux = interval_image(G_aux, state_box(spec))
     state_grids = [box_grid(s.sets.state, s.grid.state) for s in subs]
     aux = []

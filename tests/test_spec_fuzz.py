@@ -159,28 +159,25 @@ def test_check_cli_never_crashes_long(tmp_path, data):
     _check(tmp_path, data)
 
 
-# --- crashes the fuzzing found beyond the loader (in lift/grid/lmi, outside cfabs/spec): reported to the lead ------
-# strict xfail: each test starts failing (XPASS) once `check` turns the case into SpecError/exit 1 instead of crashing.
+# --- crashes the fuzzing found beyond the loader (in lift/grid/lmi): now located spec errors ------------------------
 
 
 def _crashes_check(text: str) -> None:
     spec = cfabs.parse_spec(text)  # the spec itself is valid
-    try:
+    with pytest.raises(cfabs.SpecError) as info:
         cfabs.check(spec)
-    except cfabs.CfabsError:
-        return
-    raise AssertionError("check returned")  # pragma: no cover - a report is fine too
+    assert all(i.line is not None for i in info.value.issues)  # located
 
 
-@pytest.mark.xfail(strict=True, raises=ZeroDivisionError, reason="grid.exact_internal_grid divides by a step that underflows to 0")
-def test_subnormal_ring_gain_crashes_lift():
+def test_subnormal_ring_gain_is_a_spec_error():
+    """exact_internal_grid divided by a step that underflows to 0 (ZeroDivisionError)."""
     text = TEXTS["traffic-ring-50-coarse.yaml"].decode().replace("G: {ring: {gain: 1.0}}", "G: {ring: {gain: 5.0e-324}}")
     assert "5.0e-324" in text
     _crashes_check(text)
 
 
-@pytest.mark.xfail(strict=True, raises=Exception, reason="lifting overflows to inf; lmi.network_lmi's eigvalsh raises LinAlgError")
-def test_huge_D_crashes_network_lmi():
+def test_huge_D_is_a_lifting_error():
+    """The lifting overflowed to inf and network_lmi's eigvalsh raised LinAlgError."""
     d = yaml.safe_load(TEXTS["case1-unstabilizable.yaml"])
     d["subsystems"][1]["D"] = 1e300
     _crashes_check(yaml.safe_dump(d))
