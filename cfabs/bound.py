@@ -69,19 +69,33 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
     X̄_i^{11}' = X̄_i^{11} + |η_i| I. ``Con_1a`` is then re-evaluated with these
     X̄^{11}; a remaining λmax > 0 is returned as slack and charged to κ by
     :func:`network_constants` (e^T S e ≤ slack ‖e‖² ≤ slack · V / α).
+    A condition whose float margin is negative but which holds in exact rational
+    arithmetic (:mod:`cfabs.exact`, computed only when needed) needs no absorption.
 
     Raises
     ------
     CertificateError
         When absorbing a violation pushes some κ̂_i' to 1 or beyond.
     """
+    from .exact import exact_check
     from .lmi import network_lmi_matrix
+
+    exact = report.exact
+
+    def holds_exactly(i: int | None) -> bool:  # i = None: Con_1a
+        nonlocal exact
+        if exact is None:
+            exact = exact_check(report)
+        o = exact.network if i is None else exact.local[i]
+        return o is not None and o.status == "holds"
 
     out = []
     changed = False
-    for s in report.subsystems:
+    for i, s in enumerate(report.subsystems):
         c = s.aux.certificate
         eta = max(0.0, -float(s.local_lmi.margin))
+        if eta > 0.0 and holds_exactly(i):
+            eta = 0.0
         if eta > 0.0:
             changed = True
             kh = c.kappa_hat + eta / float(np.linalg.eigvalsh(c.Mtilde)[0])
@@ -92,7 +106,8 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
             c = c.model_copy(update={"kappa_hat": kh, "X11": c.X11 + eta * np.eye(c.X11.shape[0])})
         out.append(c)
     if not changed:  # the certificates are the checked ones: reuse check's Con_1a margin (−λmax)
-        return out, max(0.0, -float(report.compositional_lmi.margin))
+        slack = max(0.0, -float(report.compositional_lmi.margin))
+        return out, 0.0 if slack > 0.0 and holds_exactly(None) else slack
     S = network_lmi_matrix(report.lifted.G_aux, out, report.mu)
     slack = max(0.0, float(np.linalg.eigvalsh(S)[-1])) if S.size else 0.0
     return out, slack

@@ -10,10 +10,12 @@ W̃_i by construction).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .exact import ExactOutcome, ExactReport, exact_check
 from .grid import Quantization
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .lmi import DEFAULT_TOL, Outcome, alpha_coefficient, local_lmi, network_lmi, psi_coefficient
@@ -88,18 +90,38 @@ class CheckReport:
     well_posed: bool
     quantization: Quantization
     problems: list[str] = field(default_factory=list)
+    exact: ExactReport | None = None  # with check(..., exact=True): the exact rational decisions
+
+    def exact_outcome(self, i: int | None) -> ExactOutcome | None:
+        """Exact outcome of subsystem i's local LMI (``None``: of ``Con_1a``), when computed."""
+        if self.exact is None:
+            return None
+        return self.exact.network if i is None else self.exact.local[i]
 
     @property
     def passed(self) -> bool:
         return (all(s.local_lmi is not None and s.local_lmi.holds for s in self.subsystems)
                 and self.compositional_lmi is not None and self.compositional_lmi.holds
-                and self.mu_bar.holds and self.well_posed)
+                and self.mu_bar.holds and self.well_posed and not (self.exact is not None and self.exact.fails))
 
     @property
     def verdict(self) -> str:
         return "pass" if self.passed else "fail"
 
     def to_dict(self) -> dict:
+        out = self._to_dict()
+        if self.exact is not None:  # exact: {status: holds|fails|not_attempted, pivot, detail} per condition
+            for i, sd in enumerate(out["subsystems"]):
+                o = self.exact.local[i]
+                sd["local_lmi"]["exact"] = o.to_dict() if o is not None else {"status": "not_attempted", "pivot": None,
+                                                                              "detail": "no certificate"}
+            o = self.exact.network
+            out["network"]["compositional_lmi"]["exact"] = o.to_dict() if o is not None else {
+                "status": "not_attempted", "pivot": None, "detail": "some certificate is missing"}
+            out["exact"] = {"reading": self.exact.reading, "data": self.exact.data}
+        return out
+
+    def _to_dict(self) -> dict:
         net = self.compositional_lmi
         return {
             "spec": str(self.spec.source) if self.spec.source is not None else self.spec.name,
@@ -121,7 +143,8 @@ class CheckReport:
 
 
 def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
-          quantization: Quantization = "radius", lifted: LiftedNetwork | None = None) -> CheckReport:
+          quantization: Quantization = "radius", lifted: LiftedNetwork | None = None,
+          exact: bool = False) -> CheckReport:
     """Verify every condition of ``spec``.
 
     Parameters
@@ -133,6 +156,9 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
         Lift with this M instead of the spec's.
     quantization : {"radius", "diameter"}
         Which quantization error q_i (and β_i) the reported constants use.
+    exact : bool
+        Also decide every LMI in exact rational arithmetic (:mod:`cfabs.exact`); an exact
+        failure fails the report, ``not_attempted`` does not.
 
     Returns
     -------
@@ -171,8 +197,9 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     mu_bar = MuBarCheck(needed=needed, value=spec.mu_bar, required=required, tol=tol)
     if needed and spec.mu_bar is None:
         problems.append("network.mu_bar is required because some internal grid has beta > 0 (Con111)")
-    return CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
-                       well_posed=True, quantization=quantization, problems=problems)
+    report = CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
+                         well_posed=True, quantization=quantization, problems=problems)
+    return dataclasses.replace(report, exact=exact_check(report)) if exact else report
 
 
 def _local_key(a: AuxSubsystem) -> bytes:

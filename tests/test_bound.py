@@ -602,7 +602,12 @@ def test_tiny_negative_margin_is_absorbed_into_kappa():
     eta = 1e-10
     s0 = rep.subsystems[0]
     fake = dataclasses.replace(s0, local_lmi=dataclasses.replace(s0.local_lmi, margin=-eta))
-    rep2 = dataclasses.replace(rep, subsystems=[fake] + rep.subsystems[1:])
+    # exact verification "not attempted" everywhere, so the faked float margin must be absorbed
+    from cfabs.exact import ExactOutcome, ExactReport
+
+    na = ExactOutcome("not_attempted")
+    rep2 = dataclasses.replace(rep, subsystems=[fake] + rep.subsystems[1:],
+                               exact=ExactReport([na] * len(rep.subsystems), na, "decimal", "test"))
     certs, slack = effective_certificates(rep2)
     assert certs[0].kappa_hat == pytest.approx(0.99 + eta / 1.0, abs=1e-15)
     np.testing.assert_allclose(certs[0].X11, 0.320112 + eta, rtol=0, atol=1e-15)

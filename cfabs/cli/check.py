@@ -22,6 +22,7 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print one JSON object per spec (a list for several).")] = False,
     tol: Annotated[float, typer.Option("--tol", min=0.0, help="Relative tolerance of the margins.")] = DEFAULT_TOL,
     quantization: Annotated[str, typer.Option("--quantization", help="radius (tight, default) or diameter (the paper's).")] = "radius",
+    exact: Annotated[bool, typer.Option("--exact", help="Also decide every LMI in exact rational arithmetic.")] = False,
 ) -> None:
     """Validate specs and verify every condition of the method.
 
@@ -43,7 +44,7 @@ def run(
                 results.append({"spec": str(path), "name": spec.name, "verdict": "fail", "M": "auto", "problems": [msg]})
                 code = max(code, 1)
                 continue
-            report = check(spec, tol=tol, quantization=q)
+            report = check(spec, tol=tol, quantization=q, exact=exact)
         except SpecError as exc:
             print(f"error: {exc}", file=sys.stderr)
             results.append({"spec": str(path), "verdict": "invalid",
@@ -67,22 +68,36 @@ def render(report: CheckReport, console) -> None:
     spec = report.spec
     title = f"{spec.source or spec.name} — {spec.name}, M = {report.lifted.M}, {report.lifted.N} subsystems"
     table = Table(title=title, title_justify="left")
-    for col in ("subsystem", "Ã", "D̃", "Σ (noise)", "W̃", "local LMI", "margin", "α_i", "κ_i", "ψ_i / q²"):
+    cols = ["subsystem", "Ã", "D̃", "Σ (noise)", "W̃", "local LMI", "margin", "α_i", "κ_i", "ψ_i / q²"]
+    if report.exact is not None:
+        cols.insert(7, "exact")
+    for col in cols:
         table.add_column(col, justify="right" if col in ("margin", "α_i", "κ_i", "ψ_i / q²") else "left")
     rows = _grouped(report)
+    index = {s.aux.name: i for i, s in enumerate(report.subsystems)}
     for names, s in rows:
         a = s.aux
         label = names[0] if len(names) == 1 else f"{names[0]} … {names[-1]} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
         margin = fmt_num(s.local_lmi.margin, 3) if s.local_lmi is not None else (s.problem or "no certificate")
-        table.add_row(label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
-                      styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient))
+        cells = [label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
+                 styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient)]
+        if report.exact is not None:
+            ex = report.exact_outcome(index[a.name])
+            cells.insert(7, "n/a" if ex is None or ex.status == "not_attempted" else
+                         ex.status if ex.status == "holds" else f"fails (pivot {ex.pivot})")
+        table.add_row(*cells)
     console.print(table)
     comp = report.compositional_lmi
     comp_status = comp.status if comp is not None else "missing"
     console.print(f"  compositional LMI (Con_1a): {styled(comp_status)}"
                   + (f", margin {fmt_num(comp.margin, 4)} (threshold {fmt_num(comp.threshold, 2)})" if comp is not None else
                      " (some certificate is missing)"))
+    if report.exact is not None:
+        ex = report.exact.network
+        console.print(f"  exact (Con_1a): {ex.label if ex is not None else 'not attempted'}"
+                      + (f" — {ex.detail}" if ex is not None and ex.detail else ""))
+        console.print(f"  exact arithmetic covers: {report.exact.data}")
     mb = report.mu_bar
     detail = ""
     if mb.needed:
