@@ -36,6 +36,7 @@ import numpy as np
 import scipy.linalg
 
 from .bound import BoundReport, bound, theorem_bound
+from .certify_exact import exact_summary, rounded_exact
 from .check import CheckReport, check
 from .errors import CertificateError, SpecError
 from .lift import AuxSubsystem, LiftedNetwork, lift
@@ -566,6 +567,8 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     for M in Ms:
         res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
         total += res.solves
+        if res.status == "certified":  # what is written: short decimals that hold exactly
+            res = rounded_exact(res, spec, eps, T, tol)
         if res.status == "certified":
             res.messages = messages + res.messages
             res.solves = total
@@ -580,15 +583,16 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
 
 
 def _verify_only(spec: Spec, eps: float, T: int, tol: float) -> CertifyResult:
-    rep = check(spec, tol=tol)
+    rep = check(spec, tol=tol, exact=True)
     M = rep.lifted.M
     if not rep.passed:
         return CertifyResult("infeasible", M, check=rep, messages=[
-            "every subsystem already has a certificate and they do not all hold; pass --all to re-optimise them"])
+            "every subsystem already has a certificate and they do not all hold (in floating point or exactly); "
+            "pass --all to re-optimise them"])
     br = bound(spec, eps, T, report=rep, on_the_fly_limit=0)
     certs = {s.name: s.certificate for s in spec.subsystems}
     return CertifyResult("certified", M, certs, mu_bar=spec.mu_bar, bound=br, check=rep,
-                         messages=["every subsystem already has a certificate; verified them"])
+                         scalars={"exact": exact_summary(rep)}, messages=["every subsystem already has a certificate; verified them"])
 
 
 def apply_certificates(spec: Spec, result: CertifyResult) -> Spec:

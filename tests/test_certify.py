@@ -353,3 +353,66 @@ def test_motivating_example_human_output(tmp_path):
     assert "certified" in text and f"written to {out}" in text and "Eq_25 bound" in text
     ind = independent(out)
     assert math.isfinite(ind["bound"]) and min(ind["local"]) > 0
+
+
+# ---------------------------------------------------------------------------
+# issue 14: short decimal certificates that hold in exact arithmetic
+
+
+def _sig_digits(x: float) -> int:
+    """Significant digits of the shortest decimal of ``x`` (what the YAML holds)."""
+    from decimal import Decimal
+
+    return len(Decimal(repr(float(x))).normalize().as_tuple().digits) if x != 0 else 1
+
+
+def _entries(v) -> list[float]:
+    return [float(x) for x in np.ravel(np.asarray(v, dtype=float))]
+
+
+def test_written_certificates_are_short_decimals_that_hold_exactly(run):
+    """Every written entry has ≤ 8 significant digits (certify reports which rounding it used), and the
+    LMIs of the written file hold exactly: RHS − LHS of each local LMI rebuilt here in Fractions from the
+    YAML's decimals has a Cholesky-type factorisation with positive leading minors (Sylvester, fractions)."""
+    from fractions import Fraction
+
+    d = yaml.safe_load(run.out.read_text())
+    digits = run.json["scalars"]["digits"]
+    assert run.json["scalars"]["exact"]["status"] == "holds"
+    for s in d["subsystems"]:
+        c = s["certificate"]
+        for key in ("Mtilde", "X11", "X12", "X22", "kappa_hat", "pi"):
+            assert max(_sig_digits(x) for x in _entries(c[key])) <= digits <= 8
+    # independent exact check of the scalar linear local LMIs (Eq_888a, K = 0): lift in Fractions from the
+    # written decimals (Φ = diag(A) + diag(D) G, Ã_i = (Φ^M)_ii, D̃_i = 1 for M > 1) and apply Sylvester
+    Fr = lambda v: Fraction(repr(_scalar(v)))  # noqa: E731
+    N, M = len(d["subsystems"]), int(d["M"])
+    G = [[Fraction(repr(float(x))) for x in row] for row in d["coupling"]["G"]]
+    Phi = [[(Fr(s["A"]) if i == j else 0) + Fr(s["D"]) * G[i][j] for j in range(N)] for i, s in enumerate(d["subsystems"])]
+    P = Phi
+    for _ in range(M - 1):
+        P = [[sum(P[i][k] * Phi[k][j] for k in range(N)) for j in range(N)] for i in range(N)]
+    for i, s in enumerate(d["subsystems"]):
+        c = s["certificate"]
+        assert c.get("K") in (None, [[0.0]], 0.0) or _scalar(c["K"]) == 0.0
+        a, dd = (P[i][i], Fraction(1)) if M > 1 else (Fr(s["A"]), Fr(s["D"]))
+        m, x11, x12, x22 = Fr(c["Mtilde"]), Fr(c["X11"]), Fr(c["X12"]), Fr(c["X22"])
+        opp, kh = 1 + Fr(c["pi"]), Fr(c["kappa_hat"])
+        p = kh * m + x22 - opp * a * a * m
+        r = x12 - a * m * dd
+        q = x11 - opp * dd * dd * m
+        assert p > 0 and p * q - r * r >= 0
+    rep = cfabs.check(cfabs.load_spec(run.out), exact=True)
+    assert rep.exact is not None and not rep.exact.fails
+    assert all(o is not None and o.status == "holds" for o in rep.exact.local)
+    assert rep.exact.network is not None and rep.exact.network.status == "holds"
+
+
+@pytest.mark.parametrize("x, digits, direction, want", [
+    (0.123456789, 6, 0, 0.123457), (0.9900001, 3, 1, 0.991), (0.0166349, 3, -1, 0.0166), (-2.71828, 2, 1, -2.7),
+    (1234567.0, 3, 0, 1230000.0), (0.0, 6, 0, 0.0),
+])
+def test_round_sig(x, digits, direction, want):
+    from cfabs.certify_exact import round_sig
+
+    assert round_sig(x, digits, direction) == want

@@ -42,7 +42,7 @@ def run(
         certified = apply_certificates(s, result)
 
         def verify(path: Path) -> None:
-            rep = check(load_spec(path))
+            rep = check(load_spec(path), exact=True)
             if not rep.passed:
                 raise CertificateError(f"the written spec does not pass `cfabs check` ({path}); nothing written")
 
@@ -66,13 +66,18 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
         return
     b = result.bound
     sc = result.scalars
-    if sc:
+    if "kappa_hat" in sc:
         pis = ", ".join(f"{k}: {fmt_num(v)}" for k, v in list(sc.get("pi", {}).items())[:8])
         console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))}, π = {{{pis}}}, μ̄ = {fmt_num(sc.get('mu_bar'))}, "
                       f"gains: {sc.get('gains')}, reduced network LMI: {sc.get('reduced_network_lmi')}")
     rep = result.check
     local = [s.local_lmi.margin for s in rep.subsystems if s.local_lmi is not None]
     console.print(f"  smallest local margin {fmt_num(min(local))}, compositional margin {fmt_num(rep.compositional_lmi.margin)}")
+    ex = sc.get("exact", {})
+    if ex:
+        digits = f", certificates rounded to {sc['digits']} significant digits" if "digits" in sc else ""
+        console.print(f"  exact verification: {ex.get('status')} (local: {ex.get('local')}, Con_1a: {ex.get('network')})"
+                      f"{digits}")
     console.print(f"  Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
                   f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
     console.print(f"  written to {written}")
