@@ -16,7 +16,8 @@ Method (documented in README "How certify searches"):
 * **Scalars outside.** Coordinate search over grids of κ̂, each π_i and μ̄/(1 − κ̂),
   keeping the best *verified* bound (the certificate is re-checked with
   :func:`cfabs.check.check` and the bound recomputed with :func:`cfabs.bound.bound`).
-* **Gains.** K_i ∈ {0, discrete LQR (Q = I, R = I) on (Ã_i, B_i)}; the better verified bound wins.
+* **Gains.** K_i = 0, the discrete LQR gain (Q = I, R = I) on (Ã_i, B_i), and a pattern
+  search over K = t·K_lqr (:mod:`cfabs.certify_gain`); the best verified bound wins.
 * **Scale.** Identical subsystems share one certificate. When all subsystems are
   identical and scalar with a normal G_a, ``Con_1a`` is exactly one linear
   inequality per eigenvalue λ of G_a: X11|λ|² + 2 X12 Re λ + X22 ≤ 0.
@@ -37,6 +38,8 @@ import scipy.linalg
 
 from .bound import BoundReport, bound, theorem_bound
 from .certify_exact import exact_summary, rounded_exact
+from .certify_gain import pattern_search
+from .certify_sdp import gain_is_free, recover_gain, schur_local_lmi
 from .check import CheckReport, check
 from .errors import CertificateError, SpecError
 from .lift import AuxSubsystem, LiftedNetwork, lift
@@ -155,7 +158,7 @@ def _is_normal(G: np.ndarray) -> bool:
 class _Problem:
     """A parametrised cvxpy problem for one choice of gains; scalars are cvxpy Parameters."""
 
-    def __init__(self, net: LiftedNetwork, classes: list[_Class], gains: list[np.ndarray], horizon: int,
+    def __init__(self, net: LiftedNetwork, classes: list[_Class], gains: list[np.ndarray | None], horizon: int,
                  fixed: dict[int, Certificate] | None = None):
         self.net = net
         self.classes = classes
@@ -163,6 +166,7 @@ class _Problem:
         self.fixed = fixed or {}
         self.kappa_hat = cp.Parameter(nonneg=True, value=0.9)
         self.one_plus_pi = [cp.Parameter(nonneg=True, value=2.0) for _ in classes]
+        self.sqrt_pi = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]  # √π of the free-gain Schur form
         # objective weights (already multiplied by the Eq_25 branch-2 factors and normalised)
         self.psi_weight = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]  # (1 + c/π) q² per member
         self.r_weight = [cp.Parameter(nonneg=True, value=0.0) for _ in classes]  # β_i² per member
@@ -187,7 +191,8 @@ class _Problem:
             t = cp.Variable(nonneg=True)
             tau = cp.Variable(nonneg=True) if a.nonlinear is not None else None
             A = _effective_A(a)
-            Acl = A + a.B @ gains[k]
+            free_gain = gains[k] is None  # K_i is a decision variable (cfabs.certify_sdp)
+            Acl = A + a.B @ (np.zeros((a.m, n)) if free_gain else gains[k])
             D = a.D
             opp = self.one_plus_pi[k]
             if a.nonlinear is None:
@@ -213,8 +218,15 @@ class _Problem:
                 dim = n + p + q
                 # with fixed neighbours the scale is pinned: rescaling by 1/τ would change Con_1a
                 cons.append(tau == 1.0 if self.fixed else tau >= 1e-6)
-            diff = rhs - lhs
-            cons += [0.5 * (diff + diff.T) >> MARGIN * np.eye(dim), Mt >> np.eye(n), Mt << t * np.eye(n)]
+            Nv = cp.Variable((n, n)) if free_gain else None
+            if Nv is not None:
+                big = schur_local_lmi(Mt, Nv, D, a.nonlinear.E if a.nonlinear is not None else None, rhs, opp - 1,
+                                      self.sqrt_pi[k])
+                cons.append(big >> MARGIN * np.eye(big.shape[0]))
+            else:
+                diff = rhs - lhs
+                cons.append(0.5 * (diff + diff.T) >> MARGIN * np.eye(dim))
+            cons += [Mt >> np.eye(n), Mt << t * np.eye(n)]
             obj_psi = obj_psi + self.psi_weight[k] * t
             obj_v = obj_v + self.w_v * cp.trace(Mt @ c.ee)
             r = None
@@ -222,7 +234,7 @@ class _Problem:
                 r = cp.Variable(nonneg=True)
                 cons.append(X11 << r * np.eye(p))
                 obj_psi = obj_psi + self.r_weight[k] * r
-            self.vars.append({"Mt": Mt, "X11": X11, "X12": X12, "X22": X22, "tau": tau, "r": r})
+            self.vars.append({"Mt": Mt, "X11": X11, "X12": X12, "X22": X22, "tau": tau, "r": r, "N": Nv})
         self.s = None
         G = net.G_aux
         reduced = (len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(G))
@@ -279,9 +291,11 @@ class _Problem:
             v = self.vars[k]
             scale = 1.0 / float(v["tau"].value) if v["tau"] is not None else 1.0
             sym = lambda X: 0.5 * (X + X.T)  # noqa: E731
+            K = self.gains[k] if v.get("N") is None else recover_gain(
+                sym(np.asarray(v["Mt"].value)), np.asarray(v["N"].value), _effective_A(c.aux), c.aux.B)
             out.append(Certificate(
                 Mtilde=sym(np.asarray(v["Mt"].value)) * scale,
-                K=self.gains[k] if c.aux.m else None,
+                K=K if c.aux.m else None,
                 kappa_hat=float(self.kappa_hat.value),
                 pi=float(self.one_plus_pi[k].value) - 1.0,
                 X11=sym(np.asarray(v["X11"].value)) * scale,
@@ -340,20 +354,38 @@ def certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFA
                   for k, c in enumerate(classes)]]
     # K ≠ 0 makes the concrete input K(x − x̂) + ν̂ continuous: only for box input sets, not finite ones
     finite_inputs = any(isinstance(spec.subsystems[c.members[0]].grid.input, InputPoints) for c in classes)
+    sdp_gain = [k not in fixed and c.aux.m > 0 and gain_is_free(c.aux.B) for k, c in enumerate(classes)]
     if any(c.aux.m for c in classes) and not finite_inputs:
         lqr = [gain_sets[0][k] if k in fixed else lqr_gain(_effective_A(c.aux), c.aux.B) for k, c in enumerate(classes)]
-        if all(g is not None for g in lqr):
+        if any(sdp_gain):  # the gain as an SDP variable where B_i is invertible, LQR elsewhere
+            lqr = [None if f else (g if g is not None else gain_sets[0][k]) for k, (f, g) in enumerate(zip(sdp_gain, lqr))]
+            gain_sets.append(lqr)
+        elif all(g is not None for g in lqr):
             gain_sets.append(lqr)
     best: CertifyResult | None = None
     solves = 0
     saw_inaccurate = False
-    for label, gains in zip(("zero", "lqr"), gain_sets):
-        search = _Search(spec, net, classes, gains, fixed, free, M, eps, horizon, tol, rounds, progress, label)
-        res = search.run()
+    searches: dict[float, _Search] = {}
+
+    def run(t: float, gains: list[np.ndarray], label: str, warm: dict | None) -> float:
+        nonlocal best, solves, saw_inaccurate
+        search = searches[t] = _Search(spec, net, classes, gains, fixed, free, M, eps, horizon, tol, rounds, progress,
+                                       label)
+        res = search.run() if warm is None else search.polish(warm)
         solves += search.solves
         saw_inaccurate |= search.saw_inaccurate
         if res is not None and (best is None or res.bound.raw_bound < best.bound.raw_bound):
             best = res
+        return math.inf if res is None else res.bound.raw_bound
+
+    labels = ("zero", "sdp" if any(sdp_gain) else "lqr")
+    known = {float(t): run(float(t), gains, label, None) for t, label, gains in zip((0, 1), labels, gain_sets)}
+    if len(gain_sets) == 2 and not fixed and best is not None and not any(sdp_gain):  # K = t K_lqr
+        warm = searches[min(known, key=lambda t: known[t])].best_state
+        lqr = gain_sets[1]
+        t = pattern_search(lambda t: run(t, [t * g for g in lqr], f"{t:g}·lqr", warm), known)
+        if t not in (0.0, 1.0):  # the full scalar search at the best scale
+            run(-t, [t * g for g in lqr], f"{t:g}·lqr", None)
     if best is not None:
         best.solves = solves
         return best
@@ -377,12 +409,14 @@ class _Search:
         self.need_beta = any(x > 0 for x in b)
         self.beta2 = float(sum(a.internal_grid.error("radius") ** 2 for a in net.subsystems))
         self.nonlinear = [c.aux.nonlinear is not None for c in classes]
-        self.norms = [float(np.linalg.norm(_effective_A(c.aux) + c.aux.B @ g, 2)) for c, g in zip(classes, gains)]
+        self.norms = [0.0 if g is None else float(np.linalg.norm(_effective_A(c.aux) + c.aux.B @ g, 2))
+                      for c, g in zip(classes, gains)]
         self.cache: dict[tuple, tuple[float, CertifyResult | None]] = {}
         self.best_val = math.inf
         self.best_res: CertifyResult | None = None
         self.solves = 0
         self.saw_inaccurate = False
+        self.best_state: dict = self.start(0.99, 0.5)
 
     def evaluate(self, st: dict) -> tuple[float, CertifyResult | None]:
         """Solve the SDP at scalars ``st``; verify independently; the verified bound (inf if none)."""
@@ -400,6 +434,7 @@ class _Search:
         prob.kappa_hat.value = kh
         for k in range(len(classes)):
             prob.one_plus_pi[k].value = 1.0 + st["pi"][k]
+            prob.sqrt_pi[k].value = math.sqrt(st["pi"][k])
             prob.psi_weight[k].value = pw[k] / scale
             prob.r_weight[k].value = rw[k] / scale
         prob.w_v.value = decay / scale
@@ -531,6 +566,35 @@ class _Search:
             tried.add(round(kh, 12))
             if v < cur_val:
                 cur_val, cur_state = v, st
+        self.best_state = self.refine(cur_state, cur_val)
+        return self.best_res
+
+    def refine(self, state: dict, val: float, steps: int = 4) -> dict:
+        """Bisection of each π_i (and θ) between its best value and the neighbours ×0.95, ×1.05 that lost."""
+        for k in list(self.free) + ([None] if self.need_beta else []):
+            for out in (1.05, 0.95):
+                cur = state["theta"] if k is None else state["pi"][k]
+                lo, hi = 1.0, out
+                for _ in range(steps):
+                    mid = 0.5 * (lo + hi)
+                    st = {"kappa": state["kappa"], "pi": list(state["pi"]), "theta": state["theta"]}
+                    if k is None:
+                        st["theta"] = min(0.99, cur * mid)
+                    else:
+                        st["pi"][k] = cur * mid
+                    sv, _ = self.score(st)
+                    if sv < val * (1 - 1e-9):
+                        val, state, lo = sv, st, mid
+                    else:
+                        hi = mid
+        return state
+
+    def polish(self, state: dict) -> CertifyResult | None:
+        """Short search warm-started from ``state``: κ̂ of ``state`` and two neighbours on the 1 − κ̂ scale."""
+        for f in (1.0, 0.8, 1.25):
+            kh = 1.0 - (1.0 - state["kappa"]) * f
+            if 0.0 < kh < 1.0:
+                self.inner(kh, state["pi"], state["theta"])
         return self.best_res
 
 

@@ -383,7 +383,7 @@ def test_written_certificates_are_short_decimals_that_hold_exactly(run):
         c = s["certificate"]
         for key in ("Mtilde", "X11", "X12", "X22", "kappa_hat", "pi"):
             assert max(_sig_digits(x) for x in _entries(c[key])) <= digits <= 8
-    # independent exact check of the scalar linear local LMIs (Eq_888a, K = 0): lift in Fractions from the
+    # independent exact check of the scalar linear local LMIs (Eq_888a): lift in Fractions from the
     # written decimals (Φ = diag(A) + diag(D) G, Ã_i = (Φ^M)_ii, D̃_i = 1 for M > 1) and apply Sylvester
     Fr = lambda v: Fraction(repr(_scalar(v)))  # noqa: E731
     N, M = len(d["subsystems"]), int(d["M"])
@@ -394,8 +394,9 @@ def test_written_certificates_are_short_decimals_that_hold_exactly(run):
         P = [[sum(P[i][k] * Phi[k][j] for k in range(N)) for j in range(N)] for i in range(N)]
     for i, s in enumerate(d["subsystems"]):
         c = s["certificate"]
-        assert c.get("K") in (None, [[0.0]], 0.0) or _scalar(c["K"]) == 0.0
         a, dd = (P[i][i], Fraction(1)) if M > 1 else (Fr(s["A"]), Fr(s["D"]))
+        if c.get("K") is not None:  # A_cl = Ã + B K (Eq_2555)
+            a += Fr(s["B"]) * Fr(c["K"])
         m, x11, x12, x22 = Fr(c["Mtilde"]), Fr(c["X11"]), Fr(c["X12"]), Fr(c["X22"])
         opp, kh = 1 + Fr(c["pi"]), Fr(c["kappa_hat"])
         p = kh * m + x22 - opp * a * a * m
@@ -416,3 +417,70 @@ def test_round_sig(x, digits, direction, want):
     from cfabs.certify_exact import round_sig
 
     assert round_sig(x, digits, direction) == want
+
+
+# ---------------------------------------------------------------------------
+# issue 14: the gain as a decision
+
+
+def test_schur_form_is_the_local_lmi():
+    """The Schur complement of the lower 2n block of certify_sdp's matrix equals RHS − LHS of Eq_88a
+    as cfabs.lmi builds it directly, with A_cl = M̃⁻¹N (K = B⁻¹(M̃⁻¹N − Ã))."""
+    import cvxpy as cp
+
+    from cfabs.certify_sdp import recover_gain, schur_local_lmi
+    from cfabs.lmi import local_lmi_sides
+    from cfabs.spec import Certificate, Nonlinear
+
+    rng = np.random.default_rng(3)
+    n, p, q = 2, 2, 1
+    R = rng.normal(size=(n, n))
+    Mt = R @ R.T + np.eye(n)
+    N, A, B = rng.normal(size=(n, n)), rng.normal(size=(n, n)), rng.normal(size=(n, n)) + 2 * np.eye(n)
+    D, E, F = rng.normal(size=(n, p)), rng.normal(size=(n, q)), rng.normal(size=(q, n))
+    X11 = np.eye(p) * 3.0
+    X12 = rng.normal(size=(p, n))
+    X22 = -0.5 * np.eye(n)
+    pi, kh = 0.7, 0.9
+    nl = Nonlinear(E=E, F=F, phi="tanh", slope=[0.0, 1.0])  # a = 0: Ã = A
+    K = recover_gain(Mt, N, A, B)
+    cert = Certificate(Mtilde=Mt, K=K, kappa_hat=kh, pi=pi, X11=X11, X12=X12, X22=X22)
+    lhs, rhs = local_lmi_sides(A, B, D, cert, nl)
+    big = schur_local_lmi(cp.Constant(Mt), cp.Constant(N), D, E, cp.Constant(rhs), cp.Constant(pi),
+                          cp.Constant(np.sqrt(pi))).value
+    d = n + p + q
+    S = big[:d, :d] - big[:d, d:] @ np.linalg.solve(big[d:, d:], big[d:, :d])
+    np.testing.assert_allclose(S, rhs - lhs, rtol=0, atol=1e-10)
+
+
+def test_pattern_search_finds_the_minimum_of_a_parabola():
+    from cfabs.certify_gain import MAX_TRIALS, pattern_search
+
+    calls = []
+
+    def f(t: float) -> float:
+        calls.append(t)
+        return (t - 1.7) ** 2
+
+    known = {0.0: f(0.0), 1.0: f(1.0)}
+    t = pattern_search(f, known)
+    assert abs(t - 1.7) <= 0.125 / 2 + 1e-12
+    assert len(calls) - 2 <= MAX_TRIALS
+
+
+def test_unstable_subsystem_needs_and_gets_a_gain(kit, tmp_path):
+    """x+ = 1.5x + u + 0.1w: K = 0 leaves it unstable (no certificate can hold); the SDP gain makes it work."""
+    def mod(d):
+        d["subsystems"][0]["A"] = [[1.5]]
+        d["subsystems"][0]["sets"]["input"] = [[-2.0, 2.0]]
+        for s in d["subsystems"]:
+            s.pop("certificate")
+        d.pop("network")
+    spec = cfabs.parse_spec(kit.text(mod))
+    res = certify(spec)
+    assert res.status == "certified", res.messages
+    K = float(res.certificates["a"].K[0, 0])
+    assert abs(1.5 + K) < 1.0  # a stabilising gain, found by the SDP
+    assert res.scalars["gains"] == "sdp"
+    rep = cfabs.check(cfabs.apply_certificates(spec, res), exact=True)
+    assert rep.passed and not rep.exact.fails
