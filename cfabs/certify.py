@@ -213,7 +213,11 @@ class _Search:
         """Solve the SDP at scalars ``st``; verify independently; the verified bound (inf if none)."""
         prob, classes = self.prob, self.classes
         kh = st["kappa"]
-        mu_bar = st["theta"] * (1.0 - kh) if self.need_beta else None
+        c = st.get("scale", 1.0)
+        mu_bar = st["theta"] * (1.0 - kh) * c if self.need_beta else None  # Con111 with λmin(M̃) >= c
+        if mu_bar is not None and mu_bar >= 1.0:
+            return math.inf, None
+        prob.scale.value = c
         kappa = (1.0 - mu_bar) * (1.0 - kh) if self.need_beta else (1.0 - kh)
         decay = (1.0 - kappa) ** self.horizon
         w_psi = (1.0 - decay) / kappa
@@ -285,7 +289,8 @@ class _Search:
         return theorem_bound(V0, alpha * self.eps ** 2, psi, kappa, self.horizon)[0]
 
     def score(self, st: dict) -> tuple[float, CertifyResult | None]:
-        key = (round(st["kappa"], 12), tuple(round(x, 12) for x in st["pi"]), round(st["theta"], 12))
+        key = (round(st["kappa"], 12), tuple(round(x, 12) for x in st["pi"]), round(st["theta"], 12),
+               round(st.get("scale", 1.0), 12))
         if key not in self.cache:
             self.cache[key] = self.evaluate(st)
             if self.progress is not None:
@@ -358,7 +363,24 @@ class _Search:
             if v < cur_val:
                 cur_val, cur_state = v, st
         self.best_state = self.refine(cur_state, cur_val)
+        if self.need_beta:
+            self.best_state = self.scale_search(self.best_state)
         return self.best_res
+
+    def scale_search(self, state: dict) -> dict:
+        """The overall scale c (M̃_i ⪰ c I, μ̄ = θ c (1 − κ̂)): ψ_β/α is not scale-invariant (docs §5)."""
+        val = self.score(state)[0]
+        for c in (2.0, 4.0, 8.0, 16.0, 32.0, 64.0):
+            here = math.inf
+            for th in sorted({state["theta"], 0.5 * state["theta"], min(0.99, 2.0 * state["theta"])}):
+                st = dict(state, scale=c, theta=th)
+                sv, _ = self.score(st)
+                here = min(here, sv)
+                if sv < val * (1 - 1e-9):
+                    val, state = sv, st
+            if here > val * (1 + 1e-9) and c > 2.0 * state.get("scale", 1.0):
+                break
+        return state
 
     def refine(self, state: dict, val: float, steps: int = 4) -> dict:
         """Bisection of each π_i (and θ) between its best value and the neighbours ×0.95, ×1.05 that lost."""

@@ -120,7 +120,8 @@ class _Problem:
         self.fixed = fixed or {}
         self.kappa_hat = cp.Parameter(nonneg=True, value=0.9)
         self.one_plus_pi = [cp.Parameter(nonneg=True, value=2.0) for _ in classes]
-        self.sqrt_pi = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]  # √π of the free-gain Schur form
+        self.sqrt_pi = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]
+        self.scale = cp.Parameter(pos=True, value=1.0)  # M̃_i ⪰ c I: the overall scale (matters when β > 0)  # √π of the free-gain Schur form
         # objective weights (already multiplied by the Eq_25 branch-2 factors and normalised)
         self.psi_weight = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]  # (1 + c/π) q² per member
         self.r_weight = [cp.Parameter(nonneg=True, value=0.0) for _ in classes]  # β_i² per member
@@ -180,7 +181,7 @@ class _Problem:
             else:
                 diff = rhs - lhs
                 cons.append(0.5 * (diff + diff.T) >> MARGIN * np.eye(dim))
-            cons += [Mt >> np.eye(n), Mt << t * np.eye(n)]
+            cons += [Mt >> self.scale * np.eye(n), Mt << t * np.eye(n)]
             obj_psi = obj_psi + self.psi_weight[k] * t
             obj_v = obj_v + self.w_v * cp.trace(Mt @ c.ee)
             r = None
