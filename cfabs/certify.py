@@ -261,7 +261,8 @@ class _Search:
                             mu_bar=mu_bar, bound=br, check=rep,
                             scalars={"kappa_hat": kh, "pi": {c.aux.name: st["pi"][k] for k, c in enumerate(classes)
                                                              if k not in self.fixed},
-                                     "mu_bar": mu_bar, "reduced_network_lmi": prob.reduced, "gains": self.label})
+                                     "mu_bar": mu_bar, "reduced_network_lmi": prob.reduced, "gains": self.label,
+                                     "scale": st.get("scale", 1.0)})
         if br.raw_bound < self.best_val:
             self.best_val, self.best_res = br.raw_bound, res
         return br.raw_bound, res

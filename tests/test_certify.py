@@ -484,3 +484,13 @@ def test_unstable_subsystem_needs_and_gets_a_gain(kit, tmp_path):
     assert res.scalars["gains"] == "sdp"
     rep = cfabs.check(cfabs.apply_certificates(spec, res), exact=True)
     assert rep.passed and not rep.exact.fails
+
+
+def test_scale_is_reported_and_bounds_mtilde(run):
+    """With β > 0 certify searches the overall scale c: M̃_i ⪰ c I (up to the 6..8-digit rounding)."""
+    c = run.json["scalars"]["scale"]
+    assert c >= 1.0
+    d = yaml.safe_load(run.out.read_text())
+    for s in d["subsystems"]:
+        lam = float(np.linalg.eigvalsh(np.atleast_2d(np.asarray(s["certificate"]["Mtilde"], dtype=float)))[0])
+        assert lam >= c * (1 - 1e-5)

@@ -69,7 +69,8 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
     if "kappa_hat" in sc:
         pis = ", ".join(f"{k}: {fmt_num(v)}" for k, v in list(sc.get("pi", {}).items())[:8])
         console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))}, π = {{{pis}}}, μ̄ = {fmt_num(sc.get('mu_bar'))}, "
-                      f"gains: {sc.get('gains')}, reduced network LMI: {sc.get('reduced_network_lmi')}")
+                      f"gains: {sc.get('gains')}, scale: {fmt_num(sc.get('scale', 1.0))}, "
+                      f"reduced network LMI: {sc.get('reduced_network_lmi')}")
     rep = result.check
     local = [s.local_lmi.margin for s in rep.subsystems if s.local_lmi is not None]
     console.print(f"  smallest local margin {fmt_num(min(local))}, compositional margin {fmt_num(rep.compositional_lmi.margin)}")
