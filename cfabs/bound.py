@@ -18,13 +18,14 @@ import numpy as np
 
 from .check import CheckReport, check
 from .dp import worst_case_exit
-from .errors import CertificateError, SpecError
-from .grid import BoxGrid, ExactGridError, Quantization, exact_internal_grid
+from .errors import CertificateError, ExactGridError, SpecError
+from .exact import exact_check
+from .grid import BoxGrid, Quantization, exact_internal_grid
 from .lift import AuxSubsystem
 from .lmi import DEFAULT_TOL, network_lmi_matrix, xcmp_blocks
 from .spec import Certificate, Spec
 from .store.fit import open_mdps
-from .store.identity import sharing_error, subsystem_key
+from .store.identity import class_key, sharing_error
 from .store.read import build_abstraction
 
 #: MDPs up to this many entries are built in memory when no ``mdps`` directory is given.
@@ -56,6 +57,8 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
     X̄_i^{11}' = X̄_i^{11} + |η_i| I. ``Con_1a`` is then re-evaluated with these
     X̄^{11}; a remaining λmax > 0 is returned as slack and charged to κ by
     :func:`network_constants` (e^T S e ≤ slack ‖e‖² ≤ slack · V / α).
+    A condition whose float margin is negative but which holds in exact rational
+    arithmetic (:mod:`cfabs.exact`, computed only when needed) needs no absorption.
 
     Raises
     ------
@@ -63,11 +66,22 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
         When absorbing a violation pushes some κ̂_i' to 1 or beyond.
     """
 
+    exact = report.exact
+
+    def holds_exactly(i: int | None) -> bool:  # i = None: Con_1a
+        nonlocal exact
+        if exact is None:
+            exact = exact_check(report)
+        o = exact.network if i is None else exact.local[i]
+        return o is not None and o.status == "holds"
+
     out = []
     changed = False
-    for s in report.subsystems:
+    for i, s in enumerate(report.subsystems):
         c = s.aux.certificate
         eta = max(0.0, -float(s.local_lmi.margin))
+        if eta > 0.0 and holds_exactly(i):
+            eta = 0.0
         if eta > 0.0:
             changed = True
             kh = c.kappa_hat + eta / float(np.linalg.eigvalsh(c.Mtilde)[0])
@@ -78,7 +92,8 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
             c = c.model_copy(update={"kappa_hat": kh, "X11": c.X11 + eta * np.eye(c.X11.shape[0])})
         out.append(c)
     if not changed:  # the certificates are the checked ones: reuse check's Con_1a margin (−λmax)
-        return out, max(0.0, -float(report.compositional_lmi.margin))
+        slack = max(0.0, -float(report.compositional_lmi.margin))
+        return out, 0.0 if slack > 0.0 and holds_exactly(None) else slack
     S = network_lmi_matrix(report.lifted.G_aux, out, report.mu)
     slack = max(0.0, float(np.linalg.eigvalsh(S)[-1])) if S.size else 0.0
     return out, slack
@@ -274,9 +289,6 @@ def require_certified(report: CheckReport) -> None:
                            + "\n  ".join(shown) + "\nrun `cfabs certify` to find valid certificates")
 
 
-def _mdp_key(a: AuxSubsystem) -> bytes:
-    # the rounded key of cfabs.store (one definition), plus the slope range (certify's classes depend on it)
-    return subsystem_key(a).encode() + (str(a.nonlinear.slope).encode() if a.nonlinear is not None else b"")
 
 
 def exit_mass(report: CheckReport, cells: list[int], horizon: int,
@@ -298,7 +310,7 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
         abstractions = {}
         sharing: dict[str, float] = {}
         for a in subs:
-            k = _mdp_key(a)
+            k = class_key(a)
             if k not in cache:
                 cache[k] = (build_abstraction(a), a)
             abstractions[a.name], rep_aux = cache[k]

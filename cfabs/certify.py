@@ -16,7 +16,8 @@ Method (documented in README "How certify searches"):
 * **Scalars outside.** Coordinate search over grids of κ̂, each π_i and μ̄/(1 − κ̂),
   keeping the best *verified* bound (the certificate is re-checked with
   :func:`cfabs.check.check` and the bound recomputed with :func:`cfabs.bound.bound`).
-* **Gains.** K_i ∈ {0, discrete LQR (Q = I, R = I) on (Ã_i, B_i)}; the better verified bound wins.
+* **Gains.** K_i = 0, the discrete LQR gain (Q = I, R = I) on (Ã_i, B_i), and a pattern
+  search over K = t·K_lqr (:mod:`cfabs.certify_gain`); the best verified bound wins.
 * **Scale.** Identical subsystems share one certificate. When all subsystems are
   identical and scalar with a normal G_a, ``Con_1a`` is exactly one linear
   inequality per eigenvalue λ of G_a: X11|λ|² + 2 X12 Re λ + X22 ≤ 0.
@@ -26,20 +27,21 @@ from __future__ import annotations
 
 import dataclasses
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-import cvxpy as cp
 import numpy as np
 import scipy.linalg
 
-from .bound import BoundReport, _mdp_key, bound, theorem_bound
+from .bound import BoundReport, bound, theorem_bound
+from .certify_exact import exact_summary, rounded_exact
+from .certify_gain import pattern_search
+from .certify_sdp import _Class, _classes, _effective_A, _Problem, gain_is_free
 from .check import CheckReport, check
 from .errors import CertificateError, SpecError
 from .lift import AuxSubsystem, LiftedNetwork, lift
-from .lmi import DEFAULT_TOL, loop_transform
+from .lmi import DEFAULT_TOL
 from .spec import Certificate, InputPoints, Network, Spec
 
 Status = Literal["certified", "infeasible", "inconclusive"]
@@ -47,7 +49,6 @@ Status = Literal["certified", "infeasible", "inconclusive"]
 KAPPA_GRID = (0.999, 0.995, 0.99, 0.97, 0.9, 0.8, 0.6)
 PI_GRID = (0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
 THETA_GRID = (0.1, 0.5, 0.9)
-MARGIN = 1e-7
 
 
 @dataclass
@@ -93,10 +94,6 @@ def lqr_gain(A: np.ndarray, B: np.ndarray) -> np.ndarray | None:
     return -np.linalg.solve(B.T @ P @ B + np.eye(B.shape[1]), B.T @ P @ A)
 
 
-def _effective_A(a: AuxSubsystem) -> np.ndarray:
-    return loop_transform(a.A, a.nonlinear)[0] if a.nonlinear is not None else a.A
-
-
 def stabilisability_problem(a: AuxSubsystem) -> str:
     """A message when (Ã_i, B_i) has an uncontrollable mode with |λ| >= 1 (PBH test), else ''."""
     A, B = _effective_A(a), a.B
@@ -108,195 +105,6 @@ def stabilisability_problem(a: AuxSubsystem) -> str:
                 what = "is not Schur" if B.shape[1] == 0 else "has an unstable mode the input cannot reach"
                 return f"{a.name}: Ã = {np.round(A, 4).tolist() if n > 1 else round(float(A[0, 0]), 4)} {what} (|λ| = {abs(lam):.4g})"
     return ""
-
-
-# ---------------------------------------------------------------------------
-# the SDP for fixed scalars
-
-
-@dataclass
-class _Class:
-    """Identical auxiliary subsystems sharing one certificate."""
-
-    members: list[int]
-    aux: AuxSubsystem
-    q: float
-    beta: float
-    ee: np.ndarray  # Σ over members of e eᵀ, e = a_i − Π(a_i)
-
-
-def _classes(net: LiftedNetwork, report_q: list[float], report_b: list[float], keep: bool = False) -> list[_Class]:
-    x0 = net.spec.initial_state
-    groups: dict[bytes, _Class] = {}
-    for i, a in enumerate(net.subsystems):
-        key = _mdp_key(a) + np.float64(report_q[i]).tobytes() + np.float64(report_b[i]).tobytes()
-        if keep and a.certificate is not None:
-            key += b"cert" + repr(a.certificate.model_dump()).encode()
-        e = x0[net.state_offsets[i]:net.state_offsets[i + 1]]
-        if a.state_grid.index_of(e)[0] >= 0:
-            e = e - a.state_grid.quantize(e)[0]
-        else:
-            e = np.zeros_like(e)
-        if key not in groups:
-            groups[key] = _Class([i], a, report_q[i], report_b[i], np.outer(e, e))
-        else:
-            groups[key].members.append(i)
-            groups[key].ee = groups[key].ee + np.outer(e, e)
-    return list(groups.values())
-
-
-def _is_normal(G: np.ndarray) -> bool:
-    return bool(np.allclose(G.T @ G, G @ G.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(G).max()) ** 2)))
-
-
-class _Problem:
-    """A parametrised cvxpy problem for one choice of gains; scalars are cvxpy Parameters."""
-
-    def __init__(self, net: LiftedNetwork, classes: list[_Class], gains: list[np.ndarray], horizon: int,
-                 fixed: dict[int, Certificate] | None = None):
-        self.net = net
-        self.classes = classes
-        self.gains = gains
-        self.fixed = fixed or {}
-        self.kappa_hat = cp.Parameter(nonneg=True, value=0.9)
-        self.one_plus_pi = [cp.Parameter(nonneg=True, value=2.0) for _ in classes]
-        # objective weights (already multiplied by the Eq_25 branch-2 factors and normalised)
-        self.psi_weight = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]  # (1 + c/π) q² per member
-        self.r_weight = [cp.Parameter(nonneg=True, value=0.0) for _ in classes]  # β_i² per member
-        self.w_v = cp.Parameter(nonneg=True, value=1.0)
-        self.beta_weight = cp.Parameter(nonneg=True, value=0.0)  # ‖β‖² / μ̄²
-        self.vars = []
-        cons = []
-        obj_psi = 0
-        obj_v = 0
-        need_beta = any(c.beta > 0 for c in classes)
-        for k, c in enumerate(classes):
-            a = c.aux
-            n, p = a.n, a.p
-            if k in self.fixed:  # a given certificate: constants in the network LMI, already checked locally
-                fc = self.fixed[k]
-                self.vars.append({"Mt": fc.Mtilde, "X11": fc.X11, "X12": fc.X12, "X22": fc.X22, "tau": None, "r": None})
-                continue
-            Mt = cp.Variable((n, n), symmetric=True)
-            X11 = cp.Variable((p, p), symmetric=True)
-            X12 = cp.Variable((p, n))
-            X22 = cp.Variable((n, n), symmetric=True)
-            t = cp.Variable(nonneg=True)
-            tau = cp.Variable(nonneg=True) if a.nonlinear is not None else None
-            A = _effective_A(a)
-            Acl = A + a.B @ gains[k]
-            D = a.D
-            opp = self.one_plus_pi[k]
-            if a.nonlinear is None:
-                lhs = cp.bmat([[opp * (Acl.T @ Mt @ Acl), Acl.T @ Mt @ D],
-                               [D.T @ Mt @ Acl, opp * (D.T @ Mt @ D)]])
-                rhs = cp.bmat([[self.kappa_hat * Mt + X22, X12.T], [X12, X11]])
-                dim = n + p
-            else:
-                E, F = a.nonlinear.E, a.nonlinear.F
-                q = E.shape[1]
-                b_eff = loop_transform(a.A, a.nonlinear)[1]
-                two_b = 0.0 if math.isinf(b_eff) else 2.0 / b_eff
-                lhs = cp.bmat([
-                    [opp * (Acl.T @ Mt @ Acl), Acl.T @ Mt @ D, Acl.T @ Mt @ E],
-                    [D.T @ Mt @ Acl, opp * (D.T @ Mt @ D), D.T @ Mt @ E],
-                    [E.T @ Mt @ Acl, E.T @ Mt @ D, opp * (E.T @ Mt @ E)],
-                ])
-                rhs = cp.bmat([
-                    [self.kappa_hat * Mt + X22, X12.T, -tau * F.T],
-                    [X12, X11, np.zeros((p, q))],
-                    [-tau * F, np.zeros((q, p)), tau * two_b * np.eye(q)],
-                ])
-                dim = n + p + q
-                # with fixed neighbours the scale is pinned: rescaling by 1/τ would change Con_1a
-                cons.append(tau == 1.0 if self.fixed else tau >= 1e-6)
-            diff = rhs - lhs
-            cons += [0.5 * (diff + diff.T) >> MARGIN * np.eye(dim), Mt >> np.eye(n), Mt << t * np.eye(n)]
-            obj_psi = obj_psi + self.psi_weight[k] * t
-            obj_v = obj_v + self.w_v * cp.trace(Mt @ c.ee)
-            r = None
-            if need_beta and c.beta > 0:
-                r = cp.Variable(nonneg=True)
-                cons.append(X11 << r * np.eye(p))
-                obj_psi = obj_psi + self.r_weight[k] * r
-            self.vars.append({"Mt": Mt, "X11": X11, "X12": X12, "X22": X22, "tau": tau, "r": r})
-        self.s = None
-        G = net.G_aux
-        reduced = (len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(G))
-        self.reduced = reduced
-        if reduced:
-            lam = np.linalg.eigvals(G)
-            pts = np.unique(np.round(np.stack([np.abs(lam) ** 2, lam.real, lam.imag], axis=1), 12), axis=0)
-            v = self.vars[0]
-            x1, x2, x3 = v["X11"][0, 0], v["X12"][0, 0], v["X22"][0, 0]
-            cons.append(x1 * pts[:, 0] + 2 * x2 * pts[:, 1] + x3 <= -MARGIN)
-            if need_beta:
-                s = self.s = cp.Variable(nonneg=True)
-                for _, re, im in pts:
-                    cons.append(cp.square(x1 * re + x2) + cp.square(x1 * im) <= s)
-                obj_psi = obj_psi + self.beta_weight * s
-        else:
-            idx = [0] * net.N
-            for k, c in enumerate(classes):
-                for i in c.members:
-                    idx[i] = k
-            X11b = _bdiag([self.vars[idx[i]]["X11"] for i in range(net.N)],
-                          [(net.subsystems[i].p, net.subsystems[i].p) for i in range(net.N)])
-            X12b = _bdiag([self.vars[idx[i]]["X12"] for i in range(net.N)],
-                          [(net.subsystems[i].p, net.subsystems[i].n) for i in range(net.N)])
-            X22b = _bdiag([self.vars[idx[i]]["X22"] for i in range(net.N)],
-                          [(net.subsystems[i].n, net.subsystems[i].n) for i in range(net.N)])
-            S = G.T @ X11b @ G + G.T @ X12b + X12b.T @ G + X22b
-            ntot = G.shape[1]
-            cons.append(0.5 * (S + S.T) << -MARGIN * np.eye(ntot))
-            if need_beta:
-                s = self.s = cp.Variable(nonneg=True)
-                C = G.T @ X11b + X12b.T  # n_tot x p_tot
-                ptot = G.shape[0]
-                cons.append(cp.bmat([[s * np.eye(ptot), C.T], [C, np.eye(ntot)]]) >> 0)
-                obj_psi = obj_psi + self.beta_weight * s
-        self.problem = cp.Problem(cp.Minimize(obj_psi + obj_v), cons)
-
-    def solve(self) -> str:
-        """Solve with Clarabel; the status is returned (inaccurate results are never used as certificates)."""
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": reported via the status
-            try:
-                self.problem.solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                return "solver_error"
-        return self.problem.status
-
-    def certificates(self) -> list[Certificate]:
-        out = []
-        for k, c in enumerate(self.classes):
-            if k in self.fixed:
-                out.append(self.fixed[k])
-                continue
-            v = self.vars[k]
-            scale = 1.0 / float(v["tau"].value) if v["tau"] is not None else 1.0
-            sym = lambda X: 0.5 * (X + X.T)  # noqa: E731
-            out.append(Certificate(
-                Mtilde=sym(np.asarray(v["Mt"].value)) * scale,
-                K=self.gains[k] if c.aux.m else None,
-                kappa_hat=float(self.kappa_hat.value),
-                pi=float(self.one_plus_pi[k].value) - 1.0,
-                X11=sym(np.asarray(v["X11"].value)) * scale,
-                X12=np.asarray(v["X12"].value) * scale,
-                X22=sym(np.asarray(v["X22"].value)) * scale,
-            ))
-        return out
-
-
-def _bdiag(blocks: list[Any], shapes: list[tuple[int, int]]) -> Any:
-    N = len(blocks)
-    rows = []
-    for i in range(N):
-        row = []
-        for j in range(N):
-            row.append(blocks[i] if i == j else np.zeros((shapes[i][0], shapes[j][1])))
-        rows.append(row)
-    return cp.bmat(rows)
 
 
 # ---------------------------------------------------------------------------
@@ -337,20 +145,38 @@ def certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFA
                   for k, c in enumerate(classes)]]
     # K ≠ 0 makes the concrete input K(x − x̂) + ν̂ continuous: only for box input sets, not finite ones
     finite_inputs = any(isinstance(spec.subsystems[c.members[0]].grid.input, InputPoints) for c in classes)
+    sdp_gain = [k not in fixed and c.aux.m > 0 and gain_is_free(c.aux.B) for k, c in enumerate(classes)]
     if any(c.aux.m for c in classes) and not finite_inputs:
         lqr = [gain_sets[0][k] if k in fixed else lqr_gain(_effective_A(c.aux), c.aux.B) for k, c in enumerate(classes)]
-        if all(g is not None for g in lqr):
+        if any(sdp_gain):  # the gain as an SDP variable where B_i is invertible, LQR elsewhere
+            lqr = [None if f else (g if g is not None else gain_sets[0][k]) for k, (f, g) in enumerate(zip(sdp_gain, lqr))]
+            gain_sets.append(lqr)
+        elif all(g is not None for g in lqr):
             gain_sets.append(lqr)
     best: CertifyResult | None = None
     solves = 0
     saw_inaccurate = False
-    for label, gains in zip(("zero", "lqr"), gain_sets):
-        search = _Search(spec, net, classes, gains, fixed, free, M, eps, horizon, tol, rounds, progress, label)
-        res = search.run()
+    searches: dict[float, _Search] = {}
+
+    def run(t: float, gains: list[np.ndarray], label: str, warm: dict | None) -> float:
+        nonlocal best, solves, saw_inaccurate
+        search = searches[t] = _Search(spec, net, classes, gains, fixed, free, M, eps, horizon, tol, rounds, progress,
+                                       label)
+        res = search.run() if warm is None else search.polish(warm)
         solves += search.solves
         saw_inaccurate |= search.saw_inaccurate
         if res is not None and (best is None or res.bound.raw_bound < best.bound.raw_bound):
             best = res
+        return math.inf if res is None else res.bound.raw_bound
+
+    labels = ("zero", "sdp" if any(sdp_gain) else "lqr")
+    known = {float(t): run(float(t), gains, label, None) for t, label, gains in zip((0, 1), labels, gain_sets)}
+    if len(gain_sets) == 2 and not fixed and best is not None and not any(sdp_gain):  # K = t K_lqr
+        warm = searches[min(known, key=lambda t: known[t])].best_state
+        lqr = gain_sets[1]
+        t = pattern_search(lambda t: run(t, [t * g for g in lqr], f"{t:g}·lqr", warm), known)
+        if t not in (0.0, 1.0):  # the full scalar search at the best scale
+            run(-t, [t * g for g in lqr], f"{t:g}·lqr", None)
     if best is not None:
         best.solves = solves
         return best
@@ -374,18 +200,24 @@ class _Search:
         self.need_beta = any(x > 0 for x in b)
         self.beta2 = float(sum(a.internal_grid.error("radius") ** 2 for a in net.subsystems))
         self.nonlinear = [c.aux.nonlinear is not None for c in classes]
-        self.norms = [float(np.linalg.norm(_effective_A(c.aux) + c.aux.B @ g, 2)) for c, g in zip(classes, gains)]
+        self.norms = [0.0 if g is None else float(np.linalg.norm(_effective_A(c.aux) + c.aux.B @ g, 2))
+                      for c, g in zip(classes, gains)]
         self.cache: dict[tuple, tuple[float, CertifyResult | None]] = {}
         self.best_val = math.inf
         self.best_res: CertifyResult | None = None
         self.solves = 0
         self.saw_inaccurate = False
+        self.best_state: dict = self.start(0.99, 0.5)
 
     def evaluate(self, st: dict) -> tuple[float, CertifyResult | None]:
         """Solve the SDP at scalars ``st``; verify independently; the verified bound (inf if none)."""
         prob, classes = self.prob, self.classes
         kh = st["kappa"]
-        mu_bar = st["theta"] * (1.0 - kh) if self.need_beta else None
+        c = st.get("scale", 1.0)
+        mu_bar = st["theta"] * (1.0 - kh) * c if self.need_beta else None  # Con111 with λmin(M̃) >= c
+        if mu_bar is not None and mu_bar >= 1.0:
+            return math.inf, None
+        prob.scale.value = c
         kappa = (1.0 - mu_bar) * (1.0 - kh) if self.need_beta else (1.0 - kh)
         decay = (1.0 - kappa) ** self.horizon
         w_psi = (1.0 - decay) / kappa
@@ -397,6 +229,7 @@ class _Search:
         prob.kappa_hat.value = kh
         for k in range(len(classes)):
             prob.one_plus_pi[k].value = 1.0 + st["pi"][k]
+            prob.sqrt_pi[k].value = math.sqrt(st["pi"][k])
             prob.psi_weight[k].value = pw[k] / scale
             prob.r_weight[k].value = rw[k] / scale
         prob.w_v.value = decay / scale
@@ -428,7 +261,8 @@ class _Search:
                             mu_bar=mu_bar, bound=br, check=rep,
                             scalars={"kappa_hat": kh, "pi": {c.aux.name: st["pi"][k] for k, c in enumerate(classes)
                                                              if k not in self.fixed},
-                                     "mu_bar": mu_bar, "reduced_network_lmi": prob.reduced, "gains": self.label})
+                                     "mu_bar": mu_bar, "reduced_network_lmi": prob.reduced, "gains": self.label,
+                                     "scale": st.get("scale", 1.0)})
         if br.raw_bound < self.best_val:
             self.best_val, self.best_res = br.raw_bound, res
         return br.raw_bound, res
@@ -456,7 +290,8 @@ class _Search:
         return theorem_bound(V0, alpha * self.eps ** 2, psi, kappa, self.horizon)[0]
 
     def score(self, st: dict) -> tuple[float, CertifyResult | None]:
-        key = (round(st["kappa"], 12), tuple(round(x, 12) for x in st["pi"]), round(st["theta"], 12))
+        key = (round(st["kappa"], 12), tuple(round(x, 12) for x in st["pi"]), round(st["theta"], 12),
+               round(st.get("scale", 1.0), 12))
         if key not in self.cache:
             self.cache[key] = self.evaluate(st)
             if self.progress is not None:
@@ -528,6 +363,52 @@ class _Search:
             tried.add(round(kh, 12))
             if v < cur_val:
                 cur_val, cur_state = v, st
+        self.best_state = self.refine(cur_state, cur_val)
+        if self.need_beta:
+            self.best_state = self.scale_search(self.best_state)
+        return self.best_res
+
+    def scale_search(self, state: dict) -> dict:
+        """The overall scale c (M̃_i ⪰ c I, μ̄ = θ c (1 − κ̂)): ψ_β/α is not scale-invariant (docs §5)."""
+        val = self.score(state)[0]
+        for c in (2.0, 4.0, 8.0, 16.0, 32.0, 64.0):
+            here = math.inf
+            for th in sorted({state["theta"], 0.5 * state["theta"], min(0.99, 2.0 * state["theta"])}):
+                st = dict(state, scale=c, theta=th)
+                sv, _ = self.score(st)
+                here = min(here, sv)
+                if sv < val * (1 - 1e-9):
+                    val, state = sv, st
+            if here > val * (1 + 1e-9) and c > 2.0 * state.get("scale", 1.0):
+                break
+        return state
+
+    def refine(self, state: dict, val: float, steps: int = 4) -> dict:
+        """Bisection of each π_i (and θ) between its best value and the neighbours ×0.95, ×1.05 that lost."""
+        for k in list(self.free) + ([None] if self.need_beta else []):
+            for out in (1.05, 0.95):
+                cur = state["theta"] if k is None else state["pi"][k]
+                lo, hi = 1.0, out
+                for _ in range(steps):
+                    mid = 0.5 * (lo + hi)
+                    st = {"kappa": state["kappa"], "pi": list(state["pi"]), "theta": state["theta"]}
+                    if k is None:
+                        st["theta"] = min(0.99, cur * mid)
+                    else:
+                        st["pi"][k] = cur * mid
+                    sv, _ = self.score(st)
+                    if sv < val * (1 - 1e-9):
+                        val, state, lo = sv, st, mid
+                    else:
+                        hi = mid
+        return state
+
+    def polish(self, state: dict) -> CertifyResult | None:
+        """Short search warm-started from ``state``: κ̂ of ``state`` and two neighbours on the 1 − κ̂ scale."""
+        for f in (1.0, 0.8, 1.25):
+            kh = 1.0 - (1.0 - state["kappa"]) * f
+            if 0.0 < kh < 1.0:
+                self.inner(kh, state["pi"], state["theta"])
         return self.best_res
 
 
@@ -564,6 +445,8 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     for M in Ms:
         res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
         total += res.solves
+        if res.status == "certified":  # what is written: short decimals that hold exactly
+            res = rounded_exact(res, spec, eps, T, tol)
         if res.status == "certified":
             res.messages = messages + res.messages
             res.solves = total
@@ -578,15 +461,16 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
 
 
 def _verify_only(spec: Spec, eps: float, T: int, tol: float) -> CertifyResult:
-    rep = check(spec, tol=tol)
+    rep = check(spec, tol=tol, exact=True)
     M = rep.lifted.M
     if not rep.passed:
         return CertifyResult("infeasible", M, check=rep, messages=[
-            "every subsystem already has a certificate and they do not all hold; pass --all to re-optimise them"])
+            "every subsystem already has a certificate and they do not all hold (in floating point or exactly); "
+            "pass --all to re-optimise them"])
     br = bound(spec, eps, T, report=rep, on_the_fly_limit=0)
     certs = {s.name: s.certificate for s in spec.subsystems}
     return CertifyResult("certified", M, certs, mu_bar=spec.mu_bar, bound=br, check=rep,
-                         messages=["every subsystem already has a certificate; verified them"])
+                         scalars={"exact": exact_summary(rep)}, messages=["every subsystem already has a certificate; verified them"])
 
 
 def apply_certificates(spec: Spec, result: CertifyResult) -> Spec:

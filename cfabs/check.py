@@ -10,13 +10,15 @@ W̃_i by construction).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from .exact import ExactOutcome, ExactReport, exact_check
 from .grid import Quantization
 from .lift import AuxSubsystem, LiftedNetwork, lift
-from .lmi import DEFAULT_TOL, Outcome, alpha_coefficient, local_lmi, network_lmi, psi_coefficient
+from .lmi import DEFAULT_TOL, Outcome, alpha_coefficient, local_key, local_lmi, network_lmi, psi_coefficient
 from .spec import Spec, interval_image, state_box
 
 
@@ -88,18 +90,38 @@ class CheckReport:
     well_posed: bool
     quantization: Quantization
     problems: list[str] = field(default_factory=list)
+    exact: ExactReport | None = None  # with check(..., exact=True): the exact rational decisions
+
+    def exact_outcome(self, i: int | None) -> ExactOutcome | None:
+        """Exact outcome of subsystem i's local LMI (``None``: of ``Con_1a``), when computed."""
+        if self.exact is None:
+            return None
+        return self.exact.network if i is None else self.exact.local[i]
 
     @property
     def passed(self) -> bool:
         return (all(s.local_lmi is not None and s.local_lmi.holds for s in self.subsystems)
                 and self.compositional_lmi is not None and self.compositional_lmi.holds
-                and self.mu_bar.holds and self.well_posed)
+                and self.mu_bar.holds and self.well_posed and not (self.exact is not None and self.exact.fails))
 
     @property
     def verdict(self) -> str:
         return "pass" if self.passed else "fail"
 
     def to_dict(self) -> dict:
+        out = self._to_dict()
+        if self.exact is not None:  # exact: {status: holds|fails|not_attempted, pivot, detail} per condition
+            for i, sd in enumerate(out["subsystems"]):
+                o = self.exact.local[i]
+                sd["local_lmi"]["exact"] = o.to_dict() if o is not None else {"status": "not_attempted", "pivot": None,
+                                                                              "detail": "no certificate"}
+            o = self.exact.network
+            out["network"]["compositional_lmi"]["exact"] = o.to_dict() if o is not None else {
+                "status": "not_attempted", "pivot": None, "detail": "some certificate is missing"}
+            out["exact"] = {"reading": self.exact.reading, "data": self.exact.data}
+        return out
+
+    def _to_dict(self) -> dict:
         net = self.compositional_lmi
         return {
             "spec": str(self.spec.source) if self.spec.source is not None else self.spec.name,
@@ -130,7 +152,8 @@ def unchosen_m(spec: Spec) -> str | None:
 
 
 def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
-          quantization: Quantization = "radius", lifted: LiftedNetwork | None = None) -> CheckReport:
+          quantization: Quantization = "radius", lifted: LiftedNetwork | None = None,
+          exact: bool = False) -> CheckReport:
     """Verify every condition of ``spec``.
 
     Parameters
@@ -142,6 +165,9 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
         Lift with this M instead of the spec's.
     quantization : {"radius", "diameter"}
         Which quantization error q_i (and β_i) the reported constants use.
+    exact : bool
+        Also decide every LMI in exact rational arithmetic (:mod:`cfabs.exact`); an exact
+        failure fails the report, ``not_attempted`` does not.
 
     Returns
     -------
@@ -163,7 +189,7 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
             problems.append(f"{a.name}: {shape_problem}")
             results.append(SubsystemCheck(a, None, None, None, None, q, beta, quantization, shape_problem))
             continue
-        key = _local_key(a)
+        key = local_key(a)
         if key not in seen:
             seen[key] = local_lmi(a.A, a.B, a.D, c, a.nonlinear, tol)
         outcome = seen[key]
@@ -180,8 +206,9 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     mu_bar = MuBarCheck(needed=needed, value=spec.mu_bar, required=required, tol=tol)
     if needed and spec.mu_bar is None:
         problems.append("network.mu_bar is required because some internal grid has beta > 0 (Con111)")
-    return CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
-                       well_posed=well_posed(net, problems), quantization=quantization, problems=problems)
+    report = CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
+                         well_posed=well_posed(net, problems), quantization=quantization, problems=problems)
+    return dataclasses.replace(report, exact=exact_check(report)) if exact else report
 
 
 def well_posed(net: LiftedNetwork, problems: list[str]) -> bool:
@@ -217,14 +244,6 @@ def well_posed(net: LiftedNetwork, problems: list[str]) -> bool:
     return ok
 
 
-def _local_key(a: AuxSubsystem) -> bytes:
-    c = a.certificate
-    parts = [a.A, a.B, a.D, a.K, c.Mtilde, c.X11, c.X12, c.X22, np.array([c.kappa_hat, c.pi])]
-    key = b"".join(np.ascontiguousarray(p, dtype=float).tobytes() + str(p.shape).encode() for p in parts)
-    if a.nonlinear is not None:
-        nl = a.nonlinear
-        key += nl.E.tobytes() + nl.F.tobytes() + nl.phi.encode() + str(nl.slope).encode()
-    return key
 
 
 def _certificate_shape_problem(a: AuxSubsystem) -> str:

@@ -23,7 +23,7 @@ import scipy.fft as sfft
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
 from .errors import AbstractionError
-from .mdp import KernelPlan
+from .mdp import KernelPlan, cell_mass, lower_mass, upper_mass
 
 #: elements of the (x̂ chunk, ŵ, ν̂) gather table held at once
 GATHER_FLOATS = 2**22
@@ -430,8 +430,6 @@ def _values_at(a: Any, ix: np.ndarray, iu: np.ndarray, t: np.ndarray, v: np.ndar
     """
     from scipy.special import ndtr
 
-    from .mdp import cell_mass, lower_mass, upper_mass
-
     out = np.empty(t.size)
     h, N, Q = a.h, a.count, a.Q
     js = Q * np.arange(N + 1)
@@ -508,8 +506,6 @@ def transition(plan: KernelPlan, ix: int, iw: int, iu: int) -> np.ndarray:
     point, so the row is bit-identical to the stored format's (for sampling, e.g. ``simulate``).
     """
     from scipy.special import ndtr
-
-    from .mdp import cell_mass, lower_mass, upper_mass
 
     per, outs = [], []
     for a in plan.axes:

@@ -22,6 +22,7 @@ from typing import Literal
 
 import numpy as np
 
+from .lift import AuxSubsystem
 from .spec import Certificate, Nonlinear
 
 Status = Literal["holds", "fails", "inconclusive"]
@@ -190,3 +191,13 @@ def psi_coefficient(cert: Certificate, nonlinear: bool) -> float:
 def alpha_coefficient(cert: Certificate) -> float:
     """α_i(s) = λmin(M̃_i) s² (``Eq_2a`` for ``Eq_7a``)."""
     return float(np.linalg.eigvalsh(cert.Mtilde)[0])
+
+def local_key(a: AuxSubsystem) -> bytes:
+    """Everything a local LMI depends on: identical subsystems (e.g. from ``count:``) are checked once."""
+    c = a.certificate
+    parts = [a.A, a.B, a.D, a.K, c.Mtilde, c.X11, c.X12, c.X22, np.array([c.kappa_hat, c.pi])]
+    key = b"".join(np.ascontiguousarray(p, dtype=float).tobytes() + str(p.shape).encode() for p in parts)
+    if a.nonlinear is not None:
+        nl = a.nonlinear
+        key += nl.E.tobytes() + nl.F.tobytes() + nl.phi.encode() + str(nl.slope).encode()
+    return key

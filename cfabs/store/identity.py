@@ -93,3 +93,8 @@ def sharing_error(rep: AuxSubsystem, aux: AuxSubsystem) -> float:
         return 1.0
     kl = 0.5 * (float(np.sum(eps - np.log1p(eps))) + float(dmu @ dmu) / float(lam_r.min()))
     return float(min(1.0, math.sqrt(max(kl, 0.0) / 2.0) * (1 + 1e-6)))
+
+
+def class_key(a: AuxSubsystem) -> bytes:
+    """:func:`subsystem_key` plus the slope range: subsystems with equal keys share an MDP and a certificate class."""
+    return subsystem_key(a).encode() + (str(a.nonlinear.slope).encode() if a.nonlinear is not None else b"")
