@@ -204,7 +204,8 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
         D_aux = [s.D for s in subs]
         ps = [s.p for s in subs]
     else:
-        PhiM = np.linalg.matrix_power(Phi, M)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
+            PhiM = np.linalg.matrix_power(Phi, M)
         G_aux = PhiM.copy()
         A_aux = []
         for i in range(len(subs)):
@@ -214,7 +215,8 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
         D_aux = [np.eye(n) for n in ns]
         ps = ns
     wo = np.concatenate([[0], np.cumsum(ps)]).astype(int)
-    covs = _noise_covariances(Phi, Rbar, xo, M)
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported just below
+        covs = _noise_covariances(Phi, Rbar, xo, M)
     if not (np.all(np.isfinite(G_aux)) and all(np.all(np.isfinite(A)) for A in A_aux)
             and all(np.all(np.isfinite(c)) for c in covs)):
         raise LiftingError([spec.issue(("M",), f"the {M}-step lifting overflows: (Ā + D̄G)^{M} or the aggregated noise "

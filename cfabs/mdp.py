@@ -388,7 +388,8 @@ class KernelPlan:
         for m in masses[1:]:
             prod = (prod[..., :, None] * m[..., None, :]).reshape(prod.shape[:2] + (-1,))
         dst[..., :nx] = prod
-        dst[..., nx] = -np.expm1(np.sum([np.log1p(-s) for s in outs], axis=0))
+        with np.errstate(divide="ignore"):  # an outside mass of 1: log1p(-1) = -inf, and the sink gets 1
+            dst[..., nx] = -np.expm1(np.sum([np.log1p(-s) for s in outs], axis=0))
 
 
 def make_plan(aux: AuxSubsystem, *, quad_tol: float | None = None) -> KernelPlan | CorrelatedPlan:
@@ -640,7 +641,8 @@ def reference_row(aux: AuxSubsystem, ix: int, iw: int, iu: int) -> np.ndarray:
     p = per[0]
     for m in per[1:]:
         p = np.outer(p, m).ravel()
-    return np.concatenate([p, [-np.expm1(np.sum(np.log1p(-np.array(outs))))]])
+    with np.errstate(divide="ignore"):  # an outside mass of 1 gives the sink 1
+        return np.concatenate([p, [-np.expm1(np.sum(np.log1p(-np.array(outs))))]])
 
 
 def single_transition(plan: KernelPlan, lat: list[tuple[np.ndarray, np.ndarray]], ix: int, iw: int, iu: int) -> np.ndarray:
@@ -655,5 +657,6 @@ def single_transition(plan: KernelPlan, lat: list[tuple[np.ndarray, np.ndarray]]
     p = per[0]
     for m in per[1:]:
         p = np.outer(p, m).ravel()
-    sink = outs[0] if len(outs) == 1 else -np.expm1(np.sum(np.log1p(-np.array(outs))))
+    with np.errstate(divide="ignore"):  # an outside mass of 1 gives the sink 1
+        sink = outs[0] if len(outs) == 1 else -np.expm1(np.sum(np.log1p(-np.array(outs))))
     return np.concatenate([p, [sink]])
