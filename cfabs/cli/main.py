@@ -21,6 +21,7 @@ from . import abstract as abstract_cmd
 from . import bound as bound_cmd
 from . import certify as certify_cmd
 from . import check as check_cmd
+from . import init as init_cmd
 from . import lift as lift_cmd
 from . import schema as schema_cmd
 from . import simulate as simulate_cmd
@@ -91,6 +92,7 @@ app.command("bound")(guarded(bound_cmd.run))
 app.command("simulate")(guarded(simulate_cmd.run))
 app.command("synthesize")(guarded(synthesize_cmd.run))
 app.command("schema")(guarded(schema_cmd.run))
+app.command("init")(guarded(init_cmd.run))
 
 
 def main() -> None:
