@@ -27,6 +27,7 @@ from . import schema as schema_cmd
 from . import simulate as simulate_cmd
 from . import synthesize as synthesize_cmd
 from .outcome import Outcome
+from .render import Command
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 70, 130
 
@@ -93,6 +94,8 @@ app.command("simulate")(guarded(simulate_cmd.run))
 app.command("synthesize")(guarded(synthesize_cmd.run))
 app.command("schema")(guarded(schema_cmd.run))
 app.command("init")(guarded(init_cmd.run))
+for _info in app.registered_commands:  # plain value labels and the exit codes in every --help (cli/render.py)
+    _info.cls = Command
 
 
 def main() -> None:

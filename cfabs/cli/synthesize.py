@@ -22,9 +22,10 @@ from .render import fmt_box, fmt_num, print_json, stdout_console
 
 def run(
     spec: Annotated[Path, typer.Argument(help="Spec file.", show_default=False)],
+    safe: Annotated[str, typer.Option("--safe", metavar="BOX", show_default=False,
+                                      help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
+                                           "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")],
     mdps: Annotated[Path, typer.Option("--mdps", help="MDP directory from `cfabs abstract` (any format).")] = Path("mdps"),
-    safe: Annotated[str, typer.Option("--safe", help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
-                                                     "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")] = "",
     horizon: Annotated[int | None, typer.Option("--horizon", min=1, help="T in M-steps (default: the spec's).")] = None,
     epsilon: Annotated[float | None, typer.Option("--epsilon", "--eps", min=0.0,
                                                   help="Shrink the safe boxes by ε, the ε of Thm_1a (default: the spec's; "
