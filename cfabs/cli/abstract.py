@@ -8,7 +8,6 @@ from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
-from rich.table import Table
 
 from ..errors import AbstractionError
 from ..lift import lift
@@ -26,7 +25,7 @@ from ..store import (
 )
 from .outcome import Outcome
 from .parse import parse_size
-from .render import print_json, stdout_console
+from .render import fit_table, print_json, stdout_console
 
 
 def run(
@@ -118,18 +117,18 @@ def _now() -> float:
 def render_plan(plan: AbstractionPlan, console) -> None:
     """Per-subsystem sizes (entries, bytes), the monolithic size (Table 1 columns) and the peak estimate."""
     lifted = plan.lifted
-    t = Table(title=f"{lifted.spec.name}: finite MDPs, M = {lifted.M}, format {plan.format}, {plan.workers} worker(s)",
-              title_justify="left")
-    for col in ("subsystem", "n_x·n_w·n_u", "entries", "dense", "Table 1", plan.format):
-        t.add_column(col, justify="left" if col == "subsystem" else "right")
+    columns = [("subsystem", "left", 0), ("n_x·n_w·n_u", "right", 2), ("entries", "right", 0), ("dense", "right", 0),
+               ("Table 1", "right", 1), (plan.format, "right", 0)]
+    rows = []
     for g in plan.groups:
         e = g.est
         names = [a.name for a in g.members]
         label = names[0] if len(names) == 1 else f"{names[0]}…{names[-1]} ×{len(names)}"
         nx, nw, nu, _ = e.shape
-        t.add_row(label, f"{nx}·{nw}·{nu}", f"{e.entries:.3g}", fmt_bytes(e.dense_bytes), fmt_bytes(e.paper_bytes),
-                  fmt_bytes(e.disk_bytes))
-    console.print(t)
+        rows.append([label, f"{nx}·{nw}·{nu}", f"{e.entries:.3g}", fmt_bytes(e.dense_bytes), fmt_bytes(e.paper_bytes),
+                     fmt_bytes(e.disk_bytes)])
+    fit_table(console, f"{lifted.spec.name}: finite MDPs, M = {lifted.M}, format {plan.format}, {plan.workers} worker(s)",
+              columns, rows)
     console.print("  entries and dense include the sink column; Table 1 = 8·n_x²·n_w·n_u bytes (the paper's convention); "
                   "identical subsystems (×k) are built once")
     mono = plan.monolithic()

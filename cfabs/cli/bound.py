@@ -16,7 +16,7 @@ from ..plot import plot_sweep
 from ..spec import load_spec
 from .outcome import Outcome
 from .parse import parse_sweep
-from .render import fmt_count, fmt_num, print_json, stdout_console
+from .render import fit_table, fmt_count, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -56,14 +56,14 @@ def run(
                         "plot": str(plot) if plot else None})
             return
         console = stdout_console()
-        table = Table(title=f"{spec} — bound sweep (theorem only; exit mass needs the MDPs)", title_justify="left")
-        for col in ("δ", "ε", "bound", "closeness", "largest MDP entries", "largest MDP bytes", "monolithic bytes"):
-            table.add_column(col, justify="right")
-        for r in rows:
-            table.add_row(fmt_num(r.delta), fmt_num(r.epsilon), fmt_num(r.bound), f"{100 * r.probability:.2f}%",
-                          fmt_count(r.largest_mdp_entries), _bytes(r.largest_mdp_bytes),
-                          f"10^{r.monolithic_entries_log10 + 0.90309:.1f} B")
-        console.print(table)
+        columns = [("δ", "right", 0), ("ε", "right", 0), ("bound", "right", 0), ("closeness", "right", 0),
+                   ("MDP entries", "right", 0), ("MDP bytes", "right", 2), ("monolithic", "right", 1)]
+        fit_table(console, f"{spec} — bound sweep (theorem only; exit mass needs the MDPs)", columns,
+                  [[fmt_num(r.delta), fmt_num(r.epsilon), fmt_num(r.bound), f"{100 * r.probability:.2f}%",
+                    fmt_count(r.largest_mdp_entries), _bytes(r.largest_mdp_bytes),
+                    f"10^{r.monolithic_entries_log10 + 0.90309:.1f} B"] for r in rows],
+                  legend={"MDP entries": "of the largest subsystem MDP (dense bytes: MDP bytes)",
+                          "monolithic": "bytes of the monolithic MDP"})
         if plot is not None:
             console.print(f"  plot written to {plot}")
         return
@@ -99,6 +99,8 @@ def render(b: BoundReport) -> None:
     console.print(f"[bold]{b.spec.source or b.spec.name}[/bold] — {b.spec.name}: ε = {fmt_num(b.epsilon)}, "
                   f"T_d = {b.horizon} (k = jM, M = {b.M}), quantization = {b.quantization}")
     table = Table(show_header=False, box=None, padding=(0, 2))
+    table.add_column(overflow="fold")
+    table.add_column(overflow="fold")  # long values wrap at spaces; a number is folded, never cut with "…"
     table.add_row("α(ε) = α·ε²", f"{fmt_num(c.alpha)}·ε² = {fmt_num(b.alpha_eps)}")
     table.add_row("κ̂ (network: κ(r) = κ̂·r)", fmt_num(c.kappa))
     table.add_row("ψ = Σμ_iψ_i + ψ_β", f"{fmt_num(c.psi_local)} + {fmt_num(c.psi_beta)} = {fmt_num(c.psi)}")

@@ -8,7 +8,6 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from .. import ci_report
 from ..check import CheckReport, SubsystemCheck, check, unchosen_m
@@ -17,7 +16,7 @@ from ..grid import Quantization
 from ..lmi import DEFAULT_TOL
 from ..spec import load_spec
 from .outcome import Outcome
-from .render import fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
+from .render import fit_table, fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
 
 
 def run(
@@ -102,18 +101,19 @@ def render(report: CheckReport, console: Console) -> None:
     """A rich table per spec: local LMIs, constants, network conditions."""
     spec = report.spec
     title = f"{spec.source or spec.name} — {spec.name}, M = {report.lifted.M}, {report.lifted.N} subsystems"
-    table = Table(title=title, title_justify="left")
-    for col in ("subsystem", "Ã", "D̃", "Σ (noise)", "W̃", "local LMI", "margin", "α_i", "κ_i", "ψ_i / q²"):
-        table.add_column(col, justify="right" if col in ("margin", "α_i", "κ_i", "ψ_i / q²") else "left")
-    rows = _grouped(report)
-    for names, s in rows:
+    columns = [("subsystem", "left", 0), ("Ã", "left", 2), ("D̃", "left", 1), ("Σ", "left", 3), ("W̃", "left", 4),
+               ("LMI", "left", 0), ("margin", "right", 0), ("α_i", "right", 0), ("κ_i", "right", 0),
+               ("ψ_i/q²", "right", 0)]
+    rows = []
+    for names, s in _grouped(report):
         a = s.aux
         label = names[0] if len(names) == 1 else f"{names[0]} … {names[-1]} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
         margin = fmt_num(s.local_lmi.margin, 3) if s.local_lmi is not None else (s.problem or "no certificate")
-        table.add_row(label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
-                      styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient))
-    console.print(table)
+        rows.append([label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
+                     styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient)])
+    fit_table(console, title, columns, rows, legend={"LMI": "local LMI (Eq_888a / Eq_88a)", "Σ": "noise covariance", "ψ_i/q²": "ψ_i per squared quantization error"},
+              narrow_hint="`cfabs lift` shows them")
     comp = report.compositional_lmi
     comp_status = comp.status if comp is not None else "missing"
     console.print(f"  compositional LMI (Con_1a): {styled(comp_status)}"

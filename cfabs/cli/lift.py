@@ -6,12 +6,11 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from ..lift import lift
 from ..spec import load_spec
 from .outcome import Outcome
-from .render import fmt_box, fmt_count, fmt_matrix, print_json, stdout_console
+from .render import fit_table, fmt_box, fmt_count, fmt_matrix, print_json, stdout_console
 
 
 def run(
@@ -25,19 +24,21 @@ def run(
         print_json(net.to_dict())
         return
     console = stdout_console()
-    table = Table(title=f"{spec} — M = {net.M}, {net.N} subsystems", title_justify="left")
-    for col in ("subsystem", "Ã", "B", "D̃", "Σ (noise)", "W̃", "n_x", "n_u", "n_w", "MDP entries"):
-        table.add_column(col, justify="right" if col.startswith("n_") or col == "MDP entries" else "left")
+    columns = [("subsystem", "left", 0), ("Ã", "left", 0), ("B", "left", 2), ("D̃", "left", 1), ("Σ", "left", 3),
+               ("W̃", "left", 0), ("n_x", "right", 0), ("n_u", "right", 0), ("n_w", "right", 0), ("entries", "right", 0)]
+    rows: list[list[str]] = []
     prev = None
     for a in net.subsystems:
-        row = (fmt_matrix(a.A), fmt_matrix(a.B), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
+        row = [fmt_matrix(a.A), fmt_matrix(a.B), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
                f"{a.state_grid.size:,}", f"{a.inputs.shape[0]:,}",
-               f"{a.internal_grid.size:,}" + (" (exact)" if a.internal_grid.exact and a.p else ""), fmt_count(a.mdp_entries()))
+               f"{a.internal_grid.size:,}" + (" (exact)" if a.internal_grid.exact and a.p else ""), fmt_count(a.mdp_entries())]
         if row == prev:
             continue  # identical to the previous subsystem (e.g. from count:); shown once
         prev = row
-        table.add_row(a.name, *row)
-    console.print(table)
+        rows.append([a.name, *row])
+    fit_table(console, f"{spec} — M = {net.M}, {net.N} subsystems", columns, rows,
+              legend={"Σ": "noise covariance", "n_x, n_u, n_w": "grid points of state, input, internal input",
+                      "entries": "MDP probabilities n_x·n_u·n_w·(n_x + 1)"}, narrow_hint="--json shows them")
     console.print(f"  G_a: {fmt_matrix(net.G_aux, max_entries=16)}  (nonzeros: {int((net.G_aux != 0).sum()):,})")
     total = sum(a.mdp_entries() for a in net.subsystems)
     console.print(f"  compositional MDP entries: {fmt_count(total)};  monolithic MDP entries: 10^{net.monolithic_entries_log10():.2f}")

@@ -10,6 +10,8 @@ from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.measure import Measurement
+from rich.table import Table
 from typer.core import TyperCommand
 
 
@@ -44,6 +46,57 @@ def fmt_box(box: np.ndarray, digits: int = 6) -> str:
 
 def fmt_count(x: float) -> str:
     return f"{x:,.0f}" if x < 1e12 else f"{x:.3e}"
+
+
+def fit_table(console: Console, title: str, columns: list[tuple[str, str, int]], rows: list[list[str]],
+              legend: dict[str, str] | None = None, narrow_hint: str = "") -> None:
+    """Print a table that fits ``console.width`` without cutting a cell.
+
+    ``columns`` are (header, justify, drop) with drop = 0 for columns always shown
+    and 1, 2, ... for the order in which optional columns are dropped on narrow
+    terminals. Headers in ``legend`` (short → long) are explained below the table.
+    When even the essential columns do not fit, every row is printed as a block of
+    ``header: value`` lines (a vertical layout), so no number is ever cut.
+    """
+    legend = legend or {}
+    shown = list(range(len(columns)))
+    droppable = sorted((c[2], i) for i, c in enumerate(columns) if c[2] > 0)
+
+    def build(idx: list[int]) -> Table:
+        t = Table(title=title or None, title_justify="left")
+        for i in idx:
+            name, justify, _ = columns[i]
+            t.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+        for r in rows:
+            t.add_row(*(r[i] for i in idx))
+        return t
+
+    def width(table: Table) -> int:
+        return Measurement.get(console, console.options.update_width(10_000), table).maximum
+
+    table = build(shown)
+    while width(table) > console.width and droppable:
+        shown.remove(droppable.pop(0)[1])
+        table = build(shown)
+    dropped = [columns[i][0] for i in range(len(columns)) if i not in shown]
+    if width(table) > console.width:
+        if title:
+            console.print(title)
+        for r in rows:
+            console.print(f"  {r[0]}")
+            for i in range(1, len(columns)):
+                console.print(f"    {columns[i][0]}: {r[i]}")
+        dropped = []
+        shown = list(range(len(columns)))
+    else:
+        console.print(table)
+    used = [columns[i][0] for i in shown]
+    notes = [f"{k} = {v}" for k, v in legend.items() if set(k.split(", ")) <= set(used)]
+    if notes:
+        console.print("  " + "; ".join(notes))
+    if dropped:
+        console.print(f"  not shown at {console.width} columns: {', '.join(dropped)}"
+                      + (f" ({narrow_hint})" if narrow_hint else " (a wider terminal or --json shows them)"))
 
 
 def json_ready(obj: Any) -> Any:

@@ -6,13 +6,12 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.table import Table
 
 from ..plot import plot_simulation
 from ..simulate import SimulationReport, simulate
 from ..spec import load_spec
 from .outcome import Outcome
-from .render import fmt_num, print_json, stdout_console
+from .render import fit_table, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -63,7 +62,8 @@ def run(
     return Outcome.of(rep.verdict == "consistent" and not rep.vacuous)
 
 
-_LABEL = {"violation": "violation (≥ ε or sink)", "distance": "‖x − x̂‖ ≥ ε before sink", "sink": "sink"}
+_LABEL = {"violation": "sup_j ‖x(jM) − x̂(jM)‖ ≥ ε or an abstract subsystem left its state set (sink), j ≤ T_d",
+          "distance": "sup_j ‖x(jM) − x̂(jM)‖ ≥ ε before the sink", "sink": "an abstract subsystem left its state set"}
 
 
 def render(r: SimulationReport, plot: Path | None = None) -> None:
@@ -71,16 +71,17 @@ def render(r: SimulationReport, plot: Path | None = None) -> None:
     console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.spec.name}: {r.runs:,} runs, seed {r.seed}, "
                   f"ε = {fmt_num(r.epsilon)}, T_d = {r.horizon} (k = jM, M = {r.M}), inputs: {r.input_mode}, "
                   f"{r.seconds:.2f} s")
-    table = Table(title_justify="left")
-    for col in ("event", "runs", "frequency", "99% interval", "bound", "check"):
-        table.add_column(col, justify="left" if col in ("event", "check") else "right")
+    columns = [("event", "left", 0), ("runs", "right", 1), ("frequency", "right", 0), ("99% interval", "right", 0),
+               ("bound", "right", 0), ("bound of", "left", 2), ("check", "left", 0)]
+    rows = []
     for c in r.checks:
         lo, hi = c.interval
         style = {"VIOLATED": "bold red", "consistent": "green"}.get(c.status, "dim")
-        table.add_row(_LABEL.get(c.event, c.event), f"{c.count:,}", fmt_num(c.frequency, 5), f"[{fmt_num(lo, 4)}, {fmt_num(hi, 4)}]",
-                      "-" if c.bound is None else f"{fmt_num(c.bound, 5)} ({c.bound_name})", f"[{style}]{c.status}[/{style}]")
-    console.print(table)
-    console.print("  violation: sup_j ‖x(jM) − x̂(jM)‖ ≥ ε or an abstract subsystem left its state set (sink), j ≤ T_d")
+        rows.append([c.event, f"{c.count:,}", fmt_num(c.frequency, 5), f"[{fmt_num(lo, 4)}, {fmt_num(hi, 4)}]",
+                     "-" if c.bound is None else fmt_num(c.bound, 5), c.bound_name or "-", f"[{style}]{c.status}[/{style}]"])
+    fit_table(console, "", columns, rows)
+    for c in r.checks:
+        console.print(f"  {c.event}: {_LABEL.get(c.event, c.event)}" + (f"; bound: {c.bound_name}" if c.bound_name else ""))
     worst = sorted(((v, k) for k, v in r.sink_by_subsystem.items() if v), reverse=True)[:5]
     if worst:
         console.print("  sink entered through: " + ", ".join(f"{k} ({v:,})" for v, k in worst))

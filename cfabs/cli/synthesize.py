@@ -8,7 +8,6 @@ from typing import Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
@@ -17,7 +16,7 @@ from ..spec import load_spec
 from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
-from .render import fmt_box, fmt_num, print_json, stdout_console
+from .render import fit_table, fmt_box, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -96,18 +95,20 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
     console = stdout_console()
     console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — safety synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
                   f"ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
-    t = Table(title_justify="left")
-    for col in ("subsystems", "n_x·n_w·n_u", "safe", "shrunk by ε", "safe cells", "ŵ of adversary", "V_0(x̂(0))"):
-        t.add_column(col, justify="left" if col in ("subsystems", "safe", "shrunk by ε") else "right")
+    columns = [("subsystems", "left", 0), ("n_x·n_w·n_u", "right", 1), ("safe", "left", 0), ("shrunk", "left", 3),
+               ("safe cells", "right", 0), ("adv. ŵ", "right", 2), ("V₀", "right", 0)]
+    rows = []
     for g in r.groups:
         vals = [r.subsystems[n].initial_value for n in g.members]
         label = g.members[0] if len(g.members) == 1 else f"{g.members[0]}…{g.members[-1]} ×{len(g.members)}"
         v = fmt_num(min(vals), 6) if len(set(vals)) == 1 else f"{fmt_num(min(vals), 6)}…{fmt_num(max(vals), 6)}"
         nx, nw, nu, _ = g.shape
         nadv = int(g.internal_mask.sum()) if g.internal_mask is not None else nw
-        t.add_row(label, f"{nx}·{nw}·{nu}", fmt_box(g.safe), fmt_box(g.safe_abstract),
-                  f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v)
-    console.print(t)
+        rows.append([label, f"{nx}·{nw}·{nu}", fmt_box(g.safe), fmt_box(g.safe_abstract),
+                     f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v])
+    fit_table(console, "", columns, rows,
+              legend={"shrunk": "safe box shrunk by ε", "adv. ŵ": "internal-input points the adversary uses",
+                      "V₀": "worst-case safety probability V_0(x̂(0)) from the initial state"})
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
     console.print(f"  network lower bound P(every abstract subsystem safe) ≥ {fmt_num(r.network_value, 6)} "
                   f"({r.network_rule}{other})")

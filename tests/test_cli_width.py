@@ -1,0 +1,83 @@
+"""Every command's tables at 80 and 160 columns: no number is cut, table lines fit, the key figures of --json appear whole."""
+
+from __future__ import annotations
+
+import json
+import re
+
+import pytest
+from conftest import SPECS
+from test_synthesize import LINEAR
+from typer.testing import CliRunner
+
+from cfabs.cli.main import app
+from cfabs.cli.render import fmt_count, fmt_num
+from cfabs.spec import parse_spec
+from cfabs.store import write_abstraction
+
+CASE1 = SPECS / "case1-unstabilizable.yaml"
+TRAFFIC = SPECS / "traffic-ring-50.yaml"
+BOX = "┏┃┡│└┗┣╇┩┓┳━"
+CUT = re.compile(r"\d…(?=[\s│┃]|$)|…\d")  # rich's ellipsis right after or before a digit: a cut number
+
+
+@pytest.fixture(scope="module")
+def linear(tmp_path_factory):
+    d = tmp_path_factory.mktemp("width")
+    spec = d / "lin.yaml"
+    spec.write_text(LINEAR)
+    write_abstraction(parse_spec(LINEAR, source=spec), d / "mdps", workers=1)
+    return d, spec
+
+
+def run(width: int, *args: object) -> str:
+    res = CliRunner(env={"COLUMNS": str(width)}).invoke(app, [str(a) for a in args], catch_exceptions=False)
+    assert res.exit_code in (0, 1), res.output
+    return res.stdout
+
+
+def json_of(*args: object) -> dict:
+    return json.loads(CliRunner().invoke(app, [str(a) for a in args] + ["--json"], catch_exceptions=False).stdout)
+
+
+def assert_legible(text: str, width: int, figures: list[str]) -> None:
+    assert not CUT.search(text), f"a number is cut at {width} columns:\n{text}"
+    for line in text.splitlines():
+        if line[:1] in BOX:
+            assert len(line) <= width, f"table line longer than {width}: {line!r}"
+    cells = [c.strip(",;:") for c in re.split(r"[\s│┃\[\]()]+", text)]
+    for f in figures:
+        assert f in cells, f"{f!r} not shown whole at {width} columns:\n{text}"
+
+
+@pytest.mark.parametrize("width", [80, 160])
+def test_check_lift_abstract(width):
+    d = json_of("check", CASE1)
+    margins = [fmt_num(s["local_lmi"]["margin"], 3) for s in d["subsystems"]]
+    wt = [fmt_num(v, 4) for s in d["subsystems"] for v in s["internal_set"][0]]
+    assert_legible(run(width, "check", CASE1), width, margins + wt)
+    lifted = json_of("lift", CASE1)
+    entries = [fmt_count(s["grid"]["mdp_entries"]) for s in lifted["subsystems"]]
+    assert_legible(run(width, "lift", CASE1), width, entries + wt)
+    assert "8,221,500" in entries  # 125·522·1·126, by hand
+    text = run(width, "abstract", CASE1, "--dry-run", "--out", "never-written")
+    assert_legible(text, width, ["8.22e+06", "9.45e+08"])  # 125·522·1·126 and 125·800·75·126
+
+
+@pytest.mark.parametrize("width", [80, 160])
+def test_bound_sweep(width):
+    d = json_of("bound", TRAFFIC, "--sweep", "eps=1,2")
+    figures = [fmt_num(r["bound"]) for r in d["rows"]] + [f"{100 * r['probability']:.2f}%" for r in d["rows"]]
+    assert_legible(run(width, "bound", TRAFFIC, "--sweep", "eps=1,2"), width, figures)
+
+
+@pytest.mark.parametrize("width", [80, 160])
+def test_synthesize_and_simulate(linear, width, tmp_path):
+    d, spec = linear
+    args = ["synthesize", spec, "--mdps", d / "mdps", "--safe", "[-0.8,0.8]", "--out"]
+    j = json_of(*args, tmp_path / "p1")
+    values = [fmt_num(v["initial_value"], 6) for v in j["subsystems"].values()]
+    assert_legible(run(width, *args, tmp_path / "p2"), width, values + ["x1", "x2"])
+    s = json_of("simulate", spec, "--mdps", d / "mdps", "--runs", 500)
+    figures = [fmt_num(c["frequency"], 5) for c in s["checks"]] + [fmt_num(v, 4) for c in s["checks"] for v in c["interval"]]
+    assert_legible(run(width, "simulate", spec, "--mdps", d / "mdps", "--runs", 500), width, figures)
