@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from .check import CheckReport, check
+from .diagnose import bound_terms, vacuity_advice
 from .dp import worst_case_exit
 from .errors import CertificateError, SpecError
 from .grid import BoxGrid, ExactGridError, Quantization, exact_internal_grid
@@ -387,10 +388,9 @@ def _why_vacuous(b: BoundReport, rep: CheckReport) -> str:
                     f"{width:.3g}); enlarge the state sets or reduce the noise")
         return (head + " (some external or internal inputs drive it to the boundary of its state set); enlarge the "
                 "state sets, restrict the input sets, or shrink the internal-input sets")
-    if b.branch == 2:
-        return (f"vacuous: ψ/κ̂ = {b.constants.psi / b.constants.kappa:.3g} exceeds α(ε) = {b.alpha_eps:.3g}; "
-                "refine the grids (smaller δ, β) or increase ε")
-    return f"vacuous: V(a, â) = {b.V0:.3g} or ψ is too large against α(ε) = {b.alpha_eps:.3g}"
+    c = b.constants
+    terms = bound_terms(b.V0, b.alpha_eps, c.psi_local, c.psi_beta, c.kappa, b.horizon, b.branch)
+    return vacuity_advice(terms, b.alpha_eps, str(b.spec.source) if b.spec.source is not None else "SPEC")
 
 
 def _src(spec: Spec) -> str | None:

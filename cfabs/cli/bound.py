@@ -93,6 +93,10 @@ def _bytes(n: float) -> str:
     return f"{n:.0f} B"
 
 
+def _closeness(bound: float) -> str:
+    return "vacuous: no guarantee (see the note below)" if bound >= 1 else f"P(close) ≥ {100 * (1 - bound):.3f}%"
+
+
 def render(b: BoundReport) -> None:
     console = stdout_console()
     c = b.constants
@@ -106,7 +110,7 @@ def render(b: BoundReport) -> None:
     table.add_row("ψ = Σμ_iψ_i + ψ_β", f"{fmt_num(c.psi_local)} + {fmt_num(c.psi_beta)} = {fmt_num(c.psi)}")
     table.add_row("V(a, â)", fmt_num(b.V0))
     table.add_row("branch of Eq_25", f"{b.branch} (α(ε) {'≥' if b.branch == 1 else '<'} ψ/κ̂ = {fmt_num(c.psi / c.kappa)})")
-    table.add_row("theorem bound", f"{fmt_num(b.bound, 6)}  →  P(close) ≥ {100 * b.probability:.3f}%")
+    table.add_row("theorem bound", f"{fmt_num(b.bound, 6)}  →  " + _closeness(b.bound))
     if b.exit is not None:
         table.add_row("exit mass (worst case)", f"{fmt_num(b.exit.total, 6)}  ({b.exit.source})")
         per = b.exit.per_subsystem
@@ -115,7 +119,7 @@ def render(b: BoundReport) -> None:
                       ", ".join(f"{k}: {fmt_num(v, 3)}" for k, v in shown))
         if b.exit.truncation_total:
             table.add_row("MDP row error (T_d · Σ_i per step)", fmt_num(b.horizon * b.exit.truncation_total, 6))
-        table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  P(close) ≥ {100 * (1 - b.combined_bound):.3f}%")
+        table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  " + _closeness(b.combined_bound))
     console.print(table)
     for n in b.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")

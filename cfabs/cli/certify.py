@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
@@ -14,7 +13,7 @@ from ..errors import CertificateError
 from ..spec import load_spec
 from ..specfile import write_spec_atomic
 from .outcome import Outcome
-from .render import fmt_num, print_json, stdout_console, styled
+from .render import StderrProgress, fmt_num, print_json, stdout_console, styled
 
 
 def run(
@@ -31,13 +30,8 @@ def run(
     """
     s = load_spec(spec)
     console = stdout_console()
-    if json_out:
-        result = certify(s, eps, reoptimise_all=all_)
-    else:
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                      console=console, transient=True) as bar:
-            task = bar.add_task("certifying", total=None)
-            result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(task, description=msg))
+    with StderrProgress("certify") as bar:
+        result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(message=msg))
     written = None
     if result.status == "certified":
         certified = apply_certificates(s, result)
@@ -73,6 +67,13 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
     rep = result.check
     local = [s.local_lmi.margin for s in rep.subsystems if s.local_lmi is not None]
     console.print(f"  smallest local margin {fmt_num(min(local))}, compositional margin {fmt_num(rep.compositional_lmi.margin)}")
-    console.print(f"  Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
-                  f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
+    if b.vacuous:
+        console.print(f"  [yellow]Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} — "
+                      "vacuous: the certificates hold but give no closeness guarantee[/yellow]")
+        for n in b.notes:
+            if n.startswith("vacuous"):
+                console.print(f"  {n}")
+    else:
+        console.print(f"  Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
+                      f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
     console.print(f"  written to {written}")

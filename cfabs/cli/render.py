@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
+import time
 from pathlib import PurePath
 from typing import Any
 
@@ -97,6 +99,70 @@ def fit_table(console: Console, title: str, columns: list[tuple[str, str, int]],
     if dropped:
         console.print(f"  not shown at {console.width} columns: {', '.join(dropped)}"
                       + (f" ({narrow_hint})" if narrow_hint else " (a wider terminal or --json shows them)"))
+
+
+class StderrProgress:
+    """Progress of work that may take long, on stderr (stdout stays clean for pipes and --json).
+
+    On a terminal: a rich bar (transient). Otherwise a heartbeat thread prints a plain line
+    ``LABEL: DONE/TOTAL, N s`` once the work has run ``delay`` seconds and then every
+    ``every`` seconds, and a last line when it ends: a piped run is never silent for long.
+    """
+
+    def __init__(self, label: str, *, delay: float = 1.0, every: float = 3.0, tty: bool | None = None) -> None:
+        self.label, self.delay, self.every = label, delay, every
+        self.tty = sys.stderr.isatty() if tty is None else tty
+        self.t0 = time.perf_counter()
+        self.printed = False
+        self.state = ""
+        self._bar: Any = None
+        self._task: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> StderrProgress:
+        self.t0 = time.perf_counter()
+        if self.tty:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=None)
+        else:
+            self._thread = threading.Thread(target=self._beat, daemon=True)
+            self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        wait = self.delay
+        while not self._stop.wait(wait):
+            self._line()
+            wait = self.every
+
+    def update(self, done: int | None = None, total: int | None = None, message: str | None = None) -> None:
+        """Report ``done`` of ``total`` steps and/or a ``message`` (what is being done now)."""
+        parts = [p for p in (f"{done}/{total}" if done is not None and total else None, message) if p]
+        self.state = ", ".join(parts)
+        if self._bar is not None:
+            self._bar.update(self._task, completed=done or 0, total=total or None,
+                             description=f"{self.label}: {message}" if message else self.label)
+
+    def _line(self) -> None:
+        self.printed = True
+        elapsed = time.perf_counter() - self.t0
+        print(f"{self.label}: {self.state + ', ' if self.state else ''}{elapsed:.0f} s", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            return
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if self.printed:
+            self.state = "done" if exc[0] is None else "stopped"
+            self._line()
 
 
 def json_ready(obj: Any) -> Any:

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
 
 from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
@@ -16,7 +15,7 @@ from ..spec import load_spec
 from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
-from .render import fit_table, fmt_box, fmt_num, print_json, stdout_console
+from .render import StderrProgress, fit_table, fmt_box, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -60,24 +59,11 @@ def run(
     if out.exists() and not force:
         raise SynthesisError(f"{out} exists; pass --force to replace it")
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
-    console = stdout_console()
     s = load_spec(spec)
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), console=console, transient=True, disable=json_out)
-    state: dict = {}
-
-    def on_progress(done: int, total: int) -> None:
-        if "task" not in state:
-            progress.start()
-            state["task"] = progress.add_task("DP steps", total=max(total, 1))
-        progress.update(state["task"], completed=done)
-
     t0 = time.perf_counter()
-    try:
+    with StderrProgress("synthesize: DP steps") as bar:
         result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress)
-    finally:
-        progress.stop()
+                            guarantee=not no_guarantee, cache_bytes=cache, progress=lambda done, total: bar.update(done, total))
     result.write(out, force=force)
     plots = plot_policies(result, plot) if plot is not None else []
     seconds = time.perf_counter() - t0
