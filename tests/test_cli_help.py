@@ -1,0 +1,94 @@
+"""--help: exit codes, plain value labels, required options, and the same options as README; dead-end hints."""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+
+import pytest
+import typer.main
+from conftest import REPO
+from helpers_cli import invoke
+
+from cfabs.bound import theorem_bound
+from cfabs.cli.main import app
+from cfabs.diagnose import bound_terms
+
+COMMANDS = typer.main.get_command(app).commands  # type: ignore[attr-defined]
+README = (REPO / "README.md").read_text()
+
+
+def options(name: str) -> set[str]:
+    return {o for p in COMMANDS[name].params for o in p.opts if o.startswith("--")} - {"--help"}
+
+
+def readme_text(name: str) -> str:
+    """The README's section ``### `cfabs NAME` ...`` and the commands-table row of NAME."""
+    row = "\n".join(line for line in README.splitlines() if line.startswith(f"| `cfabs {name} "))
+    m = re.search(rf"^### `cfabs {name}`.*?(?=^##)", README, flags=re.M | re.S)
+    return row + "\n" + (m.group(0) if m else "")
+
+
+def usage_options(name: str) -> set[str]:
+    """Options on the README's usage lines of NAME (table row, indented synopsis, `$ cfabs NAME` lines)."""
+    text = readme_text(name)
+    lines = [line for line in text.splitlines()
+             if line.startswith((f"| `cfabs {name} ", f"    cfabs {name} ", f"$ cfabs {name} ", "                 "))]
+    return set(re.findall(r"--[A-Za-z][A-Za-z-]*", "\n".join(lines)))
+
+
+@pytest.mark.parametrize("name", sorted(COMMANDS))
+def test_help_lists_exit_codes_and_plain_labels(runner, name):
+    r = invoke(runner, name, "--help")
+    assert r.exit_code == 0
+    text = " ".join(r.output.split())
+    for code in ("0 success", "1 a condition fails", "2 invalid", "70 internal error", "130 interrupted"):
+        assert code in text, (name, code)
+    assert not re.search(r"<(bool|str|int|float|path|int range|float range)>", r.output), r.output
+
+
+@pytest.mark.parametrize("name", sorted(set(COMMANDS) - {"schema"}))
+def test_readme_and_help_list_the_same_options(name):
+    documented = set(re.findall(r"--[A-Za-z][A-Za-z-]*", readme_text(name)))
+    missing = options(name) - documented
+    assert not missing, f"README's section of `cfabs {name}` does not mention {sorted(missing)}"
+    unknown = usage_options(name) - options(name)
+    assert not unknown, f"README's usage of `cfabs {name}` shows options that do not exist: {sorted(unknown)}"
+
+
+def test_synthesize_safe_is_required(runner, tmp_path):
+    safe = next(p for p in COMMANDS["synthesize"].params if "--safe" in p.opts)
+    assert safe.required
+    r = invoke(runner, "synthesize", REPO / "specs" / "traffic-ring-50-coarse.yaml", "--mdps", tmp_path)
+    assert r.exit_code == 2 and "--safe" in r.output
+
+
+@pytest.mark.parametrize("V0,alpha,psi_l,psi_b,kappa,T", [(0.1, 0.25, 0.3, 0.1, 0.05, 7), (0.0, 0.01, 0.02, 0.001, 0.6, 5),
+                                                          (0.002, 0.25, 1e-4, 3e-5, 0.0165, 7)])
+def test_bound_terms_recompose_eq25(V0, alpha, psi_l, psi_b, kappa, T):
+    """Branch 2 is a sum of the V0 and ψ terms; branch 1 is 1 − (1 − V0/α)(1 − ψ-term) (closed forms of Eq_25)."""
+    raw, branch = theorem_bound(V0, alpha, psi_l + psi_b, kappa, T)
+    t = bound_terms(V0, alpha, psi_l, psi_b, kappa, T, branch)
+    psi = t.grid + t.internal
+    expect = 1 - (1 - t.initial) * (1 - psi) if branch == 1 else t.initial + psi
+    assert math.isclose(raw, expect, rel_tol=1e-12)
+    assert math.isclose(t.grid / max(t.internal, 1e-300), psi_l / psi_b, rel_tol=1e-12)
+
+
+def test_vacuous_bound_names_the_dominant_term(runner, tmp_path):
+    """The traffic ring (printed certificate holds) at ε = 0.05: the state-grid ψ term dominates, printed as in Eq_25."""
+    spec = REPO / "specs" / "traffic-ring-50.yaml"
+    r = invoke(runner, "bound", spec, "--eps", 0.05)
+    assert r.exit_code == 1, r.output
+    assert "P(close) ≥ 0.000%" not in r.output
+    text = " ".join(r.output.split())
+    assert "vacuous" in text and "dominant: ψ (state grids, δ)" in text and "--sweep" in text
+    d = json.loads(invoke(runner, "bound", spec, "--eps", 0.05, "--json").stdout)
+    assert d["branch"] == 2
+    k, T = d["kappa"], d["horizon"]
+    psi_term = d["psi"] / (k * d["alpha_eps"]) * (1 - (1 - k) ** T)  # branch 2 of Eq_25, by hand
+    assert f"ψ {psi_term:.3g}," in text
+    r = invoke(runner, "certify", spec, "--eps", 0.05, "--out", tmp_path / "c.yaml")  # certificates given: verified
+    text = " ".join(r.output.split())
+    assert "P(close) ≥ 0.000%" not in text and "dominant: ψ (state grids, δ)" in text
