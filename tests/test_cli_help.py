@@ -92,3 +92,43 @@ def test_vacuous_bound_names_the_dominant_term(runner, tmp_path):
     r = invoke(runner, "certify", spec, "--eps", 0.05, "--out", tmp_path / "c.yaml")  # certificates given: verified
     text = " ".join(r.output.split())
     assert "P(close) ≥ 0.000%" not in text and "dominant: ψ (state grids, δ)" in text
+
+
+NONLINEAR_NO_INPUT = """\
+version: 1
+name: nl
+M: 1
+horizon: 5
+epsilon: 0.5
+initial_state: 0.0
+subsystems:
+  - name: n
+    count: 2
+    A: [[1.0]]
+{B}    D: [[0.1]]
+    R: [[0.05]]
+    nonlinear: {{E: [[0.1]], F: [[0.1]], phi: sin, slope: [-1.0, 1.0]}}
+    sets: {{state: [[-1.0, 1.0]]{U}}}
+    grid: {{state: 0.05, {V}internal: 0.01}}
+coupling:
+  G: [[0, 0.1], [0.1, 0]]
+"""
+
+
+def test_infeasible_certify_names_the_local_lmi_and_what_helps(runner, tmp_path):
+    """A nonlinear class without input (Ã' = 0.99 after the loop transformation, but E·F couples): no certificate.
+
+    certify names each subsystem's Eq_88a with its violation and suggests an input; with that input it certifies.
+    """
+    spec = tmp_path / "nl.yaml"
+    spec.write_text(NONLINEAR_NO_INPUT.format(B="", U="", V=""))
+    r = invoke(runner, "certify", spec, "--out", tmp_path / "c.yaml")
+    assert r.exit_code == 1, r.output
+    text = " ".join(r.output.split())
+    for name in ("n_1", "n_2"):
+        m = re.search(rf"{name}: its local LMI \(Eq_88a\) is violated by ([0-9.e-]+) at the best κ̂ = [0-9.]+, π = [0-9.]+", text)
+        assert m and float(m.group(1)) > 1e-6, text
+    assert "an input (B, sets.input, grid.input)" in text
+    spec.write_text(NONLINEAR_NO_INPUT.format(B="    B: [[1.0]]\n", U=", input: [[-0.5, 0.5]]", V="input: 0.25, "))
+    r = invoke(runner, "certify", spec, "--out", tmp_path / "c.yaml")
+    assert r.exit_code == 0, r.output

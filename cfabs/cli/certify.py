@@ -9,6 +9,7 @@ import typer
 
 from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
+from ..diagnose import infeasible_advice
 from ..errors import CertificateError
 from ..spec import load_spec
 from ..specfile import write_spec_atomic
@@ -30,8 +31,12 @@ def run(
     """
     s = load_spec(spec)
     console = stdout_console()
+    diagnosis: list[str] = []
     with StderrProgress("certify") as bar:
         result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(message=msg))
+        if result.status == "infeasible" and any("no certificate found" in m for m in result.messages):
+            bar.update(message="finding the local LMI that fails")
+            diagnosis = infeasible_advice(s, result.M)
     written = None
     if result.status == "certified":
         certified = apply_certificates(s, result)
@@ -45,9 +50,12 @@ def run(
     if json_out:
         d = result.to_dict()
         d["out"] = str(written) if written else None
+        d["diagnosis"] = diagnosis
         print_json(d)
     else:
         render(result, written, console)
+        for line in diagnosis:
+            console.print(f"  {line}")
     return Outcome.of(result.status == "certified")
 
 
