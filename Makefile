@@ -28,6 +28,7 @@ demo: $(STAMP)
 	$(BIN)/cfabs abstract out/case1-small-noise-certified.yaml --out out/mdps-small --force
 	$(BIN)/cfabs bound out/case1-small-noise-certified.yaml --mdps out/mdps-small
 	$(BIN)/cfabs simulate out/case1-small-noise-certified.yaml --mdps out/mdps-small --runs 20000 --seed 0
+	@echo "== cfabs is $(BIN)/cfabs: run '. $(BIN)/activate' once per shell to type the README's commands as printed"
 
 lint: $(STAMP)
 	$(BIN)/ruff check cfabs tests bench

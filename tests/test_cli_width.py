@@ -81,3 +81,25 @@ def test_synthesize_and_simulate(linear, width, tmp_path):
     s = json_of("simulate", spec, "--mdps", d / "mdps", "--runs", 500)
     figures = [fmt_num(c["frequency"], 5) for c in s["checks"]] + [fmt_num(v, 4) for c in s["checks"] for v in c["interval"]]
     assert_legible(run(width, "simulate", spec, "--mdps", d / "mdps", "--runs", 500), width, figures)
+
+
+def test_fit_table_drops_then_goes_vertical():
+    """Optional columns go first (and are named); when the essential ones do not fit either, rows become blocks."""
+    import io
+
+    from rich.console import Console
+
+    from cfabs.cli.render import fit_table
+
+    cols = [("name", "left", 0), ("long optional", "right", 1), ("value", "right", 0)]
+    rows = [["s1", "123456789.123", "-0.000123456"]]
+    for width, shown, hidden in ((60, ["123456789.123", "-0.000123456"], []),
+                                 (30, ["-0.000123456"], ["123456789.123"])):
+        buf = io.StringIO()
+        fit_table(Console(file=buf, width=width, soft_wrap=True), "t", cols, rows)
+        text = buf.getvalue()
+        assert all(s in text for s in shown) and not any(s in text for s in hidden), text
+        assert ("not shown at 30 columns: long optional" in text) == (width == 30)
+    buf = io.StringIO()
+    fit_table(Console(file=buf, width=12, soft_wrap=True), "t", cols, rows)
+    assert "value: -0.000123456" in buf.getvalue() and "long optional: 123456789.123" in buf.getvalue()
