@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 
 import pytest
@@ -62,6 +63,17 @@ def test_check_lift_abstract(width):
     assert "8,221,500" in entries  # 125·522·1·126, by hand
     text = run(width, "abstract", CASE1, "--dry-run", "--out", "never-written")
     assert_legible(text, width, ["8.22e+06", "9.45e+08"])  # 125·522·1·126 and 125·800·75·126
+
+
+@pytest.mark.parametrize("width", [80, 160])
+def test_bound_and_certify(width, tmp_path):
+    d = json_of("bound", TRAFFIC)
+    figures = [fmt_num(d["bound"], 6), fmt_num(d["psi"]), fmt_num(d["kappa"])]
+    assert_legible(run(width, "bound", TRAFFIC), width, figures)
+    c = json_of("certify", TRAFFIC, "--out", tmp_path / "a.yaml")  # every certificate given: verified
+    text = run(width, "certify", TRAFFIC, "--out", tmp_path / "b.yaml")
+    assert_legible(text, width, [fmt_num(c["bound"], 6)])
+    assert f"{100 * c['probability']:.3f}%" in text and math.isclose(c["bound"], d["bound"], rel_tol=1e-12)
 
 
 @pytest.mark.parametrize("width", [80, 160])
