@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ..bound import BoundReport, bound, sweep
@@ -16,7 +15,7 @@ from ..plot import plot_sweep
 from ..spec import load_spec
 from .outcome import Outcome
 from .parse import parse_sweep
-from .render import fit_table, fmt_count, fmt_num, print_json, stdout_console
+from .render import StderrProgress, fit_table, fmt_count, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -67,18 +66,9 @@ def run(
         if plot is not None:
             console.print(f"  plot written to {plot}")
         return
-    if json_out:
-        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep)  # type: ignore[arg-type]
-    else:
-        with Progress(TextColumn("exit mass: {task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), console=stdout_console(), transient=True) as bar:
-            task = bar.add_task("dynamic programming", total=None)
-
-            def step(name: str, t: int, total: int) -> None:
-                bar.update(task, description=f"{name}, step", completed=t, total=total)
-
-            b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
-                      progress=step)
+    with StderrProgress("bound: exit mass") as bar:
+        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
+                  progress=lambda name, t, total: bar.update(t, total, message=name))
     if json_out:
         print_json(b.to_dict())
     else:
