@@ -6,7 +6,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
 from ..bound import BoundReport, bound, sweep
@@ -16,7 +15,7 @@ from ..plot import plot_sweep
 from ..spec import load_spec
 from .outcome import Outcome
 from .parse import parse_sweep
-from .render import fmt_count, fmt_num, print_json, stdout_console
+from .render import StderrProgress, fit_table, fmt_count, fmt_num, print_json, stdout_console
 
 
 def run(
@@ -56,29 +55,20 @@ def run(
                         "plot": str(plot) if plot else None})
             return
         console = stdout_console()
-        table = Table(title=f"{spec} — bound sweep (theorem only; exit mass needs the MDPs)", title_justify="left")
-        for col in ("δ", "ε", "bound", "closeness", "largest MDP entries", "largest MDP bytes", "monolithic bytes"):
-            table.add_column(col, justify="right")
-        for r in rows:
-            table.add_row(fmt_num(r.delta), fmt_num(r.epsilon), fmt_num(r.bound), f"{100 * r.probability:.2f}%",
-                          fmt_count(r.largest_mdp_entries), _bytes(r.largest_mdp_bytes),
-                          f"10^{r.monolithic_entries_log10 + 0.90309:.1f} B")
-        console.print(table)
+        columns = [("δ", "right", 0), ("ε", "right", 0), ("bound", "right", 0), ("closeness", "right", 0),
+                   ("MDP entries", "right", 0), ("MDP bytes", "right", 2), ("monolithic", "right", 1)]
+        fit_table(console, f"{spec} — bound sweep (theorem only; exit mass needs the MDPs)", columns,
+                  [[fmt_num(r.delta), fmt_num(r.epsilon), fmt_num(r.bound), f"{100 * r.probability:.2f}%",
+                    fmt_count(r.largest_mdp_entries), _bytes(r.largest_mdp_bytes),
+                    f"10^{r.monolithic_entries_log10 + 0.90309:.1f} B"] for r in rows],
+                  legend={"MDP entries": "of the largest subsystem MDP (dense bytes: MDP bytes)",
+                          "monolithic": "bytes of the monolithic MDP"})
         if plot is not None:
             console.print(f"  plot written to {plot}")
         return
-    if json_out:
-        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep)  # type: ignore[arg-type]
-    else:
-        with Progress(TextColumn("exit mass: {task.description}"), BarColumn(), MofNCompleteColumn(),
-                      TimeElapsedColumn(), console=stdout_console(), transient=True) as bar:
-            task = bar.add_task("dynamic programming", total=None)
-
-            def step(name: str, t: int, total: int) -> None:
-                bar.update(task, description=f"{name}, step", completed=t, total=total)
-
-            b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
-                      progress=step)
+    with StderrProgress("bound: exit mass") as bar:
+        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
+                  progress=lambda name, t, total: bar.update(t, total, message=name))
     if json_out:
         print_json(b.to_dict())
     else:
@@ -93,18 +83,24 @@ def _bytes(n: float) -> str:
     return f"{n:.0f} B"
 
 
+def _closeness(bound: float) -> str:
+    return "vacuous: no guarantee (see the note below)" if bound >= 1 else f"P(close) ≥ {100 * (1 - bound):.3f}%"
+
+
 def render(b: BoundReport) -> None:
     console = stdout_console()
     c = b.constants
     console.print(f"[bold]{b.spec.source or b.spec.name}[/bold] — {b.spec.name}: ε = {fmt_num(b.epsilon)}, "
                   f"T_d = {b.horizon} (k = jM, M = {b.M}), quantization = {b.quantization}")
     table = Table(show_header=False, box=None, padding=(0, 2))
+    table.add_column(overflow="fold")
+    table.add_column(overflow="fold")  # long values wrap at spaces; a number is folded, never cut with "…"
     table.add_row("α(ε) = α·ε²", f"{fmt_num(c.alpha)}·ε² = {fmt_num(b.alpha_eps)}")
     table.add_row("κ̂ (network: κ(r) = κ̂·r)", fmt_num(c.kappa))
     table.add_row("ψ = Σμ_iψ_i + ψ_β", f"{fmt_num(c.psi_local)} + {fmt_num(c.psi_beta)} = {fmt_num(c.psi)}")
     table.add_row("V(a, â)", fmt_num(b.V0))
     table.add_row("branch of Eq_25", f"{b.branch} (α(ε) {'≥' if b.branch == 1 else '<'} ψ/κ̂ = {fmt_num(c.psi / c.kappa)})")
-    table.add_row("theorem bound", f"{fmt_num(b.bound, 6)}  →  P(close) ≥ {100 * b.probability:.3f}%")
+    table.add_row("theorem bound", f"{fmt_num(b.bound, 6)}  →  " + _closeness(b.bound))
     if b.exit is not None:
         table.add_row("exit mass (worst case)", f"{fmt_num(b.exit.total, 6)}  ({b.exit.source})")
         per = b.exit.per_subsystem
@@ -113,7 +109,7 @@ def render(b: BoundReport) -> None:
                       ", ".join(f"{k}: {fmt_num(v, 3)}" for k, v in shown))
         if b.exit.truncation_total:
             table.add_row("MDP row error (T_d · Σ_i per step)", fmt_num(b.horizon * b.exit.truncation_total, 6))
-        table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  P(close) ≥ {100 * (1 - b.combined_bound):.3f}%")
+        table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  " + _closeness(b.combined_bound))
     console.print(table)
     for n in b.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")

@@ -6,14 +6,14 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
+from ..diagnose import infeasible_advice
 from ..errors import CertificateError
 from ..spec import load_spec, write_spec_atomic
 from .outcome import Outcome
-from .render import fmt_num, print_json, stdout_console, styled
+from .render import StderrProgress, fmt_num, print_json, stdout_console, styled
 
 
 def run(
@@ -30,13 +30,12 @@ def run(
     """
     s = load_spec(spec)
     console = stdout_console()
-    if json_out:
-        result = certify(s, eps, reoptimise_all=all_)
-    else:
-        with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
-                      console=console, transient=True) as bar:
-            task = bar.add_task("certifying", total=None)
-            result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(task, description=msg))
+    diagnosis: list[str] = []
+    with StderrProgress("certify") as bar:
+        result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(message=msg))
+        if result.status == "infeasible" and any("no certificate found" in m for m in result.messages):
+            bar.update(message="finding the local LMI that fails")
+            diagnosis = infeasible_advice(s, result.M)
     written = None
     if result.status == "certified":
         certified = apply_certificates(s, result)
@@ -50,9 +49,12 @@ def run(
     if json_out:
         d = result.to_dict()
         d["out"] = str(written) if written else None
+        d["diagnosis"] = diagnosis
         print_json(d)
     else:
         render(result, written, console)
+        for line in diagnosis:
+            console.print(f"  {line}")
     return Outcome.of(result.status == "certified")
 
 
@@ -78,6 +80,13 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
         digits = f", certificates rounded to {sc['digits']} significant digits" if "digits" in sc else ""
         console.print(f"  exact verification: {ex.get('status')} (local: {ex.get('local')}, Con_1a: {ex.get('network')})"
                       f"{digits}")
-    console.print(f"  Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
-                  f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
+    if b.vacuous:
+        console.print(f"  [yellow]Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} — "
+                      "vacuous: the certificates hold but give no closeness guarantee[/yellow]")
+        for n in b.notes:
+            if n.startswith("vacuous"):
+                console.print(f"  {n}")
+    else:
+        console.print(f"  Eq_25 bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
+                      f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
     console.print(f"  written to {written}")

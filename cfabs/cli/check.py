@@ -8,7 +8,6 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.table import Table
 
 from .. import ci_report
 from ..check import CheckReport, SubsystemCheck, check, unchosen_m
@@ -17,7 +16,7 @@ from ..grid import Quantization
 from ..lmi import DEFAULT_TOL
 from ..spec import load_spec
 from .outcome import Outcome
-from .render import fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
+from .render import fit_table, fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
 
 
 def run(
@@ -103,15 +102,14 @@ def render(report: CheckReport, console: Console) -> None:
     """A rich table per spec: local LMIs, constants, network conditions."""
     spec = report.spec
     title = f"{spec.source or spec.name} — {spec.name}, M = {report.lifted.M}, {report.lifted.N} subsystems"
-    table = Table(title=title, title_justify="left")
-    cols = ["subsystem", "Ã", "D̃", "Σ (noise)", "W̃", "local LMI", "margin", "α_i", "κ_i", "ψ_i / q²"]
+    columns = [("subsystem", "left", 0), ("Ã", "left", 2), ("D̃", "left", 1), ("Σ", "left", 3), ("W̃", "left", 4),
+               ("LMI", "left", 0), ("margin", "right", 0), ("α_i", "right", 0), ("κ_i", "right", 0),
+               ("ψ_i/q²", "right", 0)]
     if report.exact is not None:
-        cols.insert(7, "exact")
-    for col in cols:
-        table.add_column(col, justify="right" if col in ("margin", "α_i", "κ_i", "ψ_i / q²") else "left")
-    rows = _grouped(report)
+        columns.insert(7, ("exact", "left", 0))
     index = {s.aux.name: i for i, s in enumerate(report.subsystems)}
-    for names, s in rows:
+    rows = []
+    for names, s in _grouped(report):
         a = s.aux
         label = names[0] if len(names) == 1 else f"{names[0]} … {names[-1]} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
@@ -122,8 +120,10 @@ def render(report: CheckReport, console: Console) -> None:
             ex = report.exact_outcome(index[a.name])
             cells.insert(7, "n/a" if ex is None or ex.status == "not_attempted" else
                          ex.status if ex.status == "holds" else f"fails (pivot {ex.pivot})")
-        table.add_row(*cells)
-    console.print(table)
+        rows.append(cells)
+    fit_table(console, title, columns, rows, legend={"LMI": "local LMI (Eq_888a / Eq_88a)", "Σ": "noise covariance",
+                                                     "ψ_i/q²": "ψ_i per squared quantization error"},
+              narrow_hint="`cfabs lift` shows them")
     comp = report.compositional_lmi
     comp_status = comp.status if comp is not None else "missing"
     console.print(f"  compositional LMI (Con_1a): {styled(comp_status)}"

@@ -5,10 +5,16 @@ from __future__ import annotations
 import json
 import math
 import sys
+import threading
+import time
+from pathlib import PurePath
 from typing import Any
 
 import numpy as np
 from rich.console import Console
+from rich.measure import Measurement
+from rich.table import Table
+from typer.core import TyperCommand
 
 
 def stdout_console() -> Console:
@@ -42,6 +48,121 @@ def fmt_box(box: np.ndarray, digits: int = 6) -> str:
 
 def fmt_count(x: float) -> str:
     return f"{x:,.0f}" if x < 1e12 else f"{x:.3e}"
+
+
+def fit_table(console: Console, title: str, columns: list[tuple[str, str, int]], rows: list[list[str]],
+              legend: dict[str, str] | None = None, narrow_hint: str = "") -> None:
+    """Print a table that fits ``console.width`` without cutting a cell.
+
+    ``columns`` are (header, justify, drop) with drop = 0 for columns always shown
+    and 1, 2, ... for the order in which optional columns are dropped on narrow
+    terminals. Headers in ``legend`` (short → long) are explained below the table.
+    When even the essential columns do not fit, every row is printed as a block of
+    ``header: value`` lines (a vertical layout), so no number is ever cut.
+    """
+    legend = legend or {}
+    shown = list(range(len(columns)))
+    droppable = sorted((c[2], i) for i, c in enumerate(columns) if c[2] > 0)
+
+    def build(idx: list[int]) -> Table:
+        t = Table(title=title or None, title_justify="left")
+        for i in idx:
+            name, justify, _ = columns[i]
+            t.add_column(name, justify=justify, no_wrap=True)  # type: ignore[arg-type]
+        for r in rows:
+            t.add_row(*(r[i] for i in idx))
+        return t
+
+    def width(table: Table) -> int:
+        return Measurement.get(console, console.options.update_width(10_000), table).maximum
+
+    table = build(shown)
+    while width(table) > console.width and droppable:
+        shown.remove(droppable.pop(0)[1])
+        table = build(shown)
+    dropped = [columns[i][0] for i in range(len(columns)) if i not in shown]
+    if width(table) > console.width:
+        if title:
+            console.print(title)
+        for r in rows:
+            console.print(f"  {r[0]}")
+            for i in range(1, len(columns)):
+                console.print(f"    {columns[i][0]}: {r[i]}")
+        dropped = []
+        shown = list(range(len(columns)))
+    else:
+        console.print(table)
+    used = [columns[i][0] for i in shown]
+    notes = [f"{k} = {v}" for k, v in legend.items() if set(k.split(", ")) <= set(used)]
+    if notes:
+        console.print("  " + "; ".join(notes))
+    if dropped:
+        console.print(f"  not shown at {console.width} columns: {', '.join(dropped)}"
+                      + (f" ({narrow_hint})" if narrow_hint else " (a wider terminal or --json shows them)"))
+
+
+class StderrProgress:
+    """Progress of work that may take long, on stderr (stdout stays clean for pipes and --json).
+
+    On a terminal: a rich bar (transient). Otherwise a heartbeat thread prints a plain line
+    ``LABEL: DONE/TOTAL, N s`` once the work has run ``delay`` seconds and then every
+    ``every`` seconds, and a last line when it ends: a piped run is never silent for long.
+    """
+
+    def __init__(self, label: str, *, delay: float = 1.0, every: float = 3.0, tty: bool | None = None) -> None:
+        self.label, self.delay, self.every = label, delay, every
+        self.tty = sys.stderr.isatty() if tty is None else tty
+        self.t0 = time.perf_counter()
+        self.printed = False
+        self.state = ""
+        self._bar: Any = None
+        self._task: Any = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def __enter__(self) -> StderrProgress:
+        self.t0 = time.perf_counter()
+        if self.tty:
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
+                                 TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=None)
+        else:
+            self._thread = threading.Thread(target=self._beat, daemon=True)
+            self._thread.start()
+        return self
+
+    def _beat(self) -> None:
+        wait = self.delay
+        while not self._stop.wait(wait):
+            self._line()
+            wait = self.every
+
+    def update(self, done: int | None = None, total: int | None = None, message: str | None = None) -> None:
+        """Report ``done`` of ``total`` steps and/or a ``message`` (what is being done now)."""
+        parts = [p for p in (f"{done}/{total}" if done is not None and total else None, message) if p]
+        self.state = ", ".join(parts)
+        if self._bar is not None:
+            self._bar.update(self._task, completed=done or 0, total=total or None,
+                             description=f"{self.label}: {message}" if message else self.label)
+
+    def _line(self) -> None:
+        self.printed = True
+        elapsed = time.perf_counter() - self.t0
+        print(f"{self.label}: {self.state + ', ' if self.state else ''}{elapsed:.0f} s", file=sys.stderr, flush=True)
+
+    def __exit__(self, *exc: object) -> None:
+        if self._bar is not None:
+            self._bar.stop()
+            return
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+        if self.printed:
+            self.state = "done" if exc[0] is None else "stopped"
+            self._line()
 
 
 def json_ready(obj: Any) -> Any:
@@ -80,3 +201,57 @@ STATUS_STYLE = {"holds": "green", "fails": "red", "inconclusive": "yellow", "mis
 def styled(status: str) -> str:
     style = STATUS_STYLE.get(status, "")
     return f"[{style}]{status}[/{style}]" if style else status
+
+
+#: the exit codes every command's --help lists (cfabs/cli/main.py maps outcomes and errors to them)
+EXIT_CODES_HELP = ("Exit codes: 0 success; 1 a condition fails, is missing or inconclusive (or no guarantee); "
+                   "2 invalid spec, data or usage; 70 internal error (please report it); 130 interrupted (Ctrl-C).")
+
+#: help labels of option value types (flags show none; an explicit metavar wins)
+_TYPE_LABELS = {"float": "FLOAT", "float range": "FLOAT", "int": "INT", "integer": "INT", "integer range": "INT",
+                "path": "PATH", "str": "TEXT", "text": "TEXT", "bool": "", "boolean": ""}
+
+
+def _type_name(p: Any) -> str:
+    """The value type of a parameter: click's ``type.name`` (typer < 0.20) or typer's annotation (newer typer)."""
+    desc = getattr(p, "type_descriptor", None)
+    if desc is not None:
+        if desc.is_path:
+            return "path"
+        ann = desc.annotation
+        args = [a for a in getattr(ann, "__args__", ()) if a is not type(None)]
+        if args:
+            ann = args[0]
+        if getattr(ann, "__origin__", None) is list:
+            ann = ann.__args__[0]
+        return "path" if isinstance(ann, type) and issubclass(ann, PurePath) else getattr(ann, "__name__", "")
+    return str(getattr(getattr(p, "type", None), "name", ""))
+
+
+def label_params(params: list[Any]) -> None:
+    """Give every parameter a plain help label: no type for flags, FLOAT/INT/PATH/TEXT for values, NAME for arguments."""
+    for p in params:
+        if getattr(p, "metavar", None) is not None:
+            continue
+        if getattr(p, "param_type_name", "") == "argument":
+            p.metavar = (p.name or "ARG").upper()
+            label = _TYPE_LABELS.get(_type_name(p), "VALUE")
+            p.display_type_rich = lambda ctx, label=label: label  # typer's <path> ignores the metavar
+        elif getattr(p, "is_flag", False):
+            p.metavar = ""
+        else:
+            p.metavar = _TYPE_LABELS.get(_type_name(p), "VALUE")
+
+
+class Command(TyperCommand):
+    """A typer command whose help shows plain value labels and, as its epilog, the exit codes."""
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        kwargs["epilog"] = kwargs.get("epilog") or EXIT_CODES_HELP
+        super().__init__(*args, **kwargs)
+        label_params(self.params)
+
+    def get_params(self, ctx: Any) -> list[Any]:
+        params = super().get_params(ctx)
+        label_params(params)  # the --help flag is added here
+        return params

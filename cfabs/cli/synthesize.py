@@ -7,8 +7,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeElapsedColumn
-from rich.table import Table
 
 from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
@@ -17,14 +15,15 @@ from ..spec import load_spec
 from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
-from .render import fmt_box, fmt_num, print_json, stdout_console
+from .render import StderrProgress, fit_table, fmt_box, fmt_num, print_json, stdout_console
 
 
 def run(
     spec: Annotated[Path, typer.Argument(help="Spec file.", show_default=False)],
+    safe: Annotated[str, typer.Option("--safe", metavar="BOX", show_default=False,
+                                      help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
+                                           "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")],
     mdps: Annotated[Path, typer.Option("--mdps", help="MDP directory from `cfabs abstract` (any format).")] = Path("mdps"),
-    safe: Annotated[str, typer.Option("--safe", help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
-                                                     "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")] = "",
     horizon: Annotated[int | None, typer.Option("--horizon", min=1, help="T in M-steps (default: the spec's).")] = None,
     epsilon: Annotated[float | None, typer.Option("--epsilon", "--eps", min=0.0,
                                                   help="Shrink the safe boxes by ε, the ε of Thm_1a (default: the spec's; "
@@ -60,24 +59,11 @@ def run(
     if out.exists() and not force:
         raise SynthesisError(f"{out} exists; pass --force to replace it")
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
-    console = stdout_console()
     s = load_spec(spec)
-    progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(), MofNCompleteColumn(),
-                        TimeElapsedColumn(), console=console, transient=True, disable=json_out)
-    state: dict = {}
-
-    def on_progress(done: int, total: int) -> None:
-        if "task" not in state:
-            progress.start()
-            state["task"] = progress.add_task("DP steps", total=max(total, 1))
-        progress.update(state["task"], completed=done)
-
     t0 = time.perf_counter()
-    try:
+    with StderrProgress("synthesize: DP steps") as bar:
         result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress)
-    finally:
-        progress.stop()
+                            guarantee=not no_guarantee, cache_bytes=cache, progress=lambda done, total: bar.update(done, total))
     result.write(out, force=force)
     plots = plot_policies(result, plot) if plot is not None else []
     seconds = time.perf_counter() - t0
@@ -95,18 +81,20 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
     console = stdout_console()
     console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — safety synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
                   f"ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
-    t = Table(title_justify="left")
-    for col in ("subsystems", "n_x·n_w·n_u", "safe", "shrunk by ε", "safe cells", "ŵ of adversary", "V_0(x̂(0))"):
-        t.add_column(col, justify="left" if col in ("subsystems", "safe", "shrunk by ε") else "right")
+    columns = [("subsystems", "left", 0), ("n_x·n_w·n_u", "right", 1), ("safe", "left", 0), ("shrunk", "left", 3),
+               ("safe cells", "right", 0), ("adv. ŵ", "right", 2), ("V₀", "right", 0)]
+    rows = []
     for g in r.groups:
         vals = [r.subsystems[n].initial_value for n in g.members]
         label = g.members[0] if len(g.members) == 1 else f"{g.members[0]}…{g.members[-1]} ×{len(g.members)}"
         v = fmt_num(min(vals), 6) if len(set(vals)) == 1 else f"{fmt_num(min(vals), 6)}…{fmt_num(max(vals), 6)}"
         nx, nw, nu, _ = g.shape
         nadv = int(g.internal_mask.sum()) if g.internal_mask is not None else nw
-        t.add_row(label, f"{nx}·{nw}·{nu}", fmt_box(g.safe), fmt_box(g.safe_abstract),
-                  f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v)
-    console.print(t)
+        rows.append([label, f"{nx}·{nw}·{nu}", fmt_box(g.safe), fmt_box(g.safe_abstract),
+                     f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v])
+    fit_table(console, "", columns, rows,
+              legend={"shrunk": "safe box shrunk by ε", "adv. ŵ": "internal-input points the adversary uses",
+                      "V₀": "worst-case safety probability V_0(x̂(0)) from the initial state"})
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
     console.print(f"  network lower bound P(every abstract subsystem safe) ≥ {fmt_num(r.network_value, 6)} "
                   f"({r.network_rule}{other})")
