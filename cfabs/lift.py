@@ -18,7 +18,6 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.linalg
 
 from .errors import ExactGridError, InternalError, LiftingError, SpecError, SpecIssue
 from .grid import (
@@ -158,9 +157,20 @@ class LiftedNetwork:
         return float(sum(2 * np.log10(s.state_grid.size) + np.log10(s.inputs.shape[0]) for s in self.subsystems))
 
 
+def block_diag(mats: list[np.ndarray]) -> np.ndarray:
+    """The block-diagonal matrix of 2-D blocks (as ``scipy.linalg.block_diag``, without importing scipy)."""
+    blocks = [np.atleast_2d(np.asarray(m, dtype=float)) for m in mats]
+    out = np.zeros((sum(b.shape[0] for b in blocks), sum(b.shape[1] for b in blocks)))
+    r = c = 0
+    for b in blocks:
+        out[r:r + b.shape[0], c:c + b.shape[1]] = b
+        r, c = r + b.shape[0], c + b.shape[1]
+    return out
+
+
 def _blockdiag(mats: list[np.ndarray], rows: list[int]) -> np.ndarray:
     fixed = [m if m.size else np.zeros((r, 0)) for m, r in zip(mats, rows)]
-    return scipy.linalg.block_diag(*fixed) if fixed else np.zeros((0, 0))
+    return block_diag(fixed) if fixed else np.zeros((0, 0))
 
 
 def lift(spec: Spec, M: int | None = None) -> LiftedNetwork:

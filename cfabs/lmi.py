@@ -22,7 +22,7 @@ from typing import Literal
 
 import numpy as np
 
-from .lift import AuxSubsystem
+from .lift import AuxSubsystem, block_diag
 from .spec import Certificate, Nonlinear
 
 Status = Literal["holds", "fails", "inconclusive"]
@@ -149,11 +149,9 @@ def local_lmi(A: np.ndarray, B: np.ndarray, D: np.ndarray, cert: Certificate,
 
 def xcmp_blocks(certs: list[Certificate], mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Block-diagonal (μ_i X11_i), (μ_i X12_i), (μ_i X22_i) of ``X_cmp`` (``Def_3a``)."""
-    import scipy.linalg
-
-    X11 = scipy.linalg.block_diag(*[mu_i * c.X11 for mu_i, c in zip(mu, certs)])
-    X12 = scipy.linalg.block_diag(*[mu_i * c.X12 for mu_i, c in zip(mu, certs)])
-    X22 = scipy.linalg.block_diag(*[mu_i * c.X22 for mu_i, c in zip(mu, certs)])
+    X11 = block_diag([mu_i * c.X11 for mu_i, c in zip(mu, certs)])
+    X12 = block_diag([mu_i * c.X12 for mu_i, c in zip(mu, certs)])
+    X22 = block_diag([mu_i * c.X22 for mu_i, c in zip(mu, certs)])
     return X11, X12, X22
 
 

@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.stats import beta as beta_dist
+from scipy.special import betaincinv
 
 from .bound import bound
 from .errors import CertificateError, InternalError, SpecError, UsageError
@@ -47,10 +47,11 @@ def clopper_pearson(k: int, n: int, level: float = LEVEL) -> tuple[float, float]
     (1 when k = n), with a = 1 − level.
     """
     if n <= 0:
-        raise ValueError("n must be positive")
+        raise UsageError(f"a confidence interval needs at least one run, found n = {n}", "runs")
     a = 1.0 - level
-    lo = 0.0 if k == 0 else float(beta_dist.ppf(a / 2, k, n - k + 1))
-    hi = 1.0 if k == n else float(beta_dist.ppf(1 - a / 2, k + 1, n - k))
+    # Beta quantiles: scipy.stats.beta.ppf(q, a, b) is scipy.special.betaincinv(a, b, q)
+    lo = 0.0 if k == 0 else float(betaincinv(k, n - k + 1, a / 2))
+    hi = 1.0 if k == n else float(betaincinv(k + 1, n - k, 1 - a / 2))
     return lo, hi
 
 

@@ -331,3 +331,14 @@ def test_lift_requires_internal_grid(kit):
         cfabs.lift(spec)
     assert info.value.issues[0].path == "subsystems[1].grid"
     assert "grid.internal is required" in info.value.issues[0].message
+
+
+def test_block_diag_equals_scipy():
+    """lift.block_diag (numpy only, for a fast start) against scipy.linalg.block_diag, empty columns included."""
+    import scipy.linalg
+
+    from cfabs.lift import block_diag
+
+    rng = np.random.default_rng(3)
+    mats = [rng.normal(size=(2, 3)), np.zeros((1, 0)), rng.normal(size=(1, 1)), rng.normal(size=(3, 2))]
+    np.testing.assert_array_equal(block_diag(mats), scipy.linalg.block_diag(*mats))

@@ -1,5 +1,27 @@
-"""The thin command-line layer: parse arguments, call the library, render results."""
+"""The thin command-line layer: parse arguments, call the library, render results.
 
-from .main import app, main
+``cfabs.cli.main`` (every command) is imported only when the console script runs or
+``app`` is asked for, so that importing one command module stays light.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+
+def main() -> None:
+    """Console-script entry point (``cfabs``)."""
+    from .main import main as run
+
+    run()
+
+
+def __getattr__(name: str) -> Any:
+    if name == "app":
+        from .main import app
+
+        return app
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = ["app", "main"]
