@@ -9,7 +9,6 @@ Derivations: ``docs/derivations.md`` §9.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -28,7 +27,7 @@ from .spec import Spec, load_spec
 from .store import subsystem_key
 from .store.atomic import write_dir_atomic
 from .store.fit import open_mdps
-from .store.policies import POLICY_MANIFEST, _json_box
+from .store.policies import _json_box, write_policy_manifest
 
 ADVERSARIES = ("safe", "full")
 ProgressFn = Callable[[int, int], None]
@@ -226,8 +225,7 @@ class SynthesisResult:
                 np.savez(d / g.file, policy=g.policy, inputs=g.inputs, value=g.value, safe_mask=g.safe_mask,
                          states=g.states, safe_abstract=g.safe_abstract, policy_input=g.policy_inputs(),
                          internal_mask=g.internal_mask if g.internal_mask is not None else np.ones(g.shape[1], dtype=bool))
-            with open(d / POLICY_MANIFEST, "w", encoding="utf-8") as f:
-                json.dump(self.manifest(), f, indent=1, allow_nan=False)
+            write_policy_manifest(d, self.manifest())  # with the digest of every policy file (store.policies)
 
         return write_dir_atomic(out, fill, force=force)
 
@@ -258,7 +256,7 @@ def _initial_cell(lifted: LiftedNetwork, a: AuxSubsystem, x0: np.ndarray) -> int
 def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], safe: Any, *,
                horizon: int | None = None, epsilon: float | None = None, adversary: str = "full",
                guarantee: bool = True, max_bytes: int = DEFAULT_BLOCK_BYTES, cache_bytes: int = DEFAULT_CACHE_BYTES,
-               progress: ProgressFn | None = None) -> SynthesisResult:
+               progress: ProgressFn | None = None, verify: bool = True) -> SynthesisResult:
     """Decentralised safety synthesis on every subsystem's finite MDP (section "Compositional Controller Synthesis").
 
     Parameters
@@ -281,6 +279,8 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], sa
     guarantee : bool
         Compute the concrete guarantee (runs ``cfabs bound``: LMI checks and the exit-mass programme).
     progress : callable(done_steps, total_steps), optional
+    verify : bool
+        Check the MDP directory's data digests before use (default); False is ``--no-verify``.
 
     Raises
     ------
@@ -299,8 +299,8 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], sa
     if adversary not in ADVERSARIES:
         raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
     boxes = parse_safe(safe, lifted)
-    fitted = open_mdps(mdps, lifted.subsystems, spec, lifted.M, same_spec=True)
-    notes: list[str] = []
+    fitted = open_mdps(mdps, lifted.subsystems, spec, lifted.M, same_spec=True, verify=verify)
+    notes: list[str] = [] if fitted.verified else ["UNVERIFIED: the MDP data digests were not checked (--no-verify)"]
     masks, shrunk = _safe_masks(lifted, boxes, eps)
     keyed, wmasks = _policy_classes(lifted, boxes, masks, adversary)
     notes += _outside_note(lifted, boxes)

@@ -25,7 +25,7 @@ from cfabs.certify import apply_certificates, certify
 from cfabs.errors import InputError
 from cfabs.simulate import EventCheck, clopper_pearson, simulate
 from cfabs.specfile import dump_spec
-from cfabs.store.policies import load_policies
+from cfabs.store.policies import load_policies, write_policy_manifest
 
 SPECS = Path(__file__).resolve().parents[1] / "specs"
 
@@ -173,9 +173,9 @@ def _write_policies(d: Path, spec: cfabs.Spec, index: int) -> Path:
     a = next(s for s in net.subsystems if s.name == "a")
     pol = np.full((spec.horizon, a.state_grid.size), index, dtype=np.int64)
     np.savez(d / "a.npz", policy=pol, inputs=a.inputs, value=np.zeros((spec.horizon + 1, a.state_grid.size)))
-    (d / "manifest.json").write_text(json.dumps({"spec_name": spec.name, "spec_hash": spec.text_hash,
-                                                 "mdp_manifest_hash": None, "horizon": spec.horizon,
-                                                 "subsystems": {"a": {"file": "a.npz"}}}))
+    write_policy_manifest(d, {"spec_name": spec.name, "spec_hash": spec.text_hash,  # records the digest of a.npz
+                              "mdp_manifest_hash": None, "horizon": spec.horizon,
+                              "subsystems": {"a": {"file": "a.npz"}}})
     return d
 
 

@@ -24,8 +24,9 @@ from ..store import (
     plan_abstraction,
     write_abstraction,
 )
+from ..store.atomic import check_writable
 from .outcome import Outcome
-from .parse import parse_size
+from .parse import check_count, check_number, parse_size
 from .render import print_json, stdout_console
 
 
@@ -51,10 +52,15 @@ def run(
     """
     if format not in FORMATS:
         raise typer.BadParameter(f"expected one of {', '.join(FORMATS)}, found {format!r}", param_hint="--format")
+    check_count(workers, "--workers")
+    check_number(cutoff, "--cutoff", positive=False, below=1.0)
+    check_number(max_entries, "--max-entries")
     mem = parse_size(max_memory) if max_memory is not None else None
     chunk = parse_size(chunk_memory) if chunk_memory is not None else DEFAULT_CHUNK_BYTES
     if chunk < 1:
         raise typer.BadParameter(f"expected a positive size, found {chunk_memory!r}", param_hint="--chunk-memory")
+    if not dry_run:
+        check_writable(out)
     console = stdout_console()
     loaded = load_spec(spec)
     if dry_run:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Annotated
 
@@ -11,11 +12,12 @@ from rich.table import Table
 
 from ..bound import BoundReport, bound, sweep
 from ..check import check
-from ..errors import SpecError
+from ..errors import SpecError, UsageError
 from ..plot import plot_sweep
 from ..spec import load_spec
+from ..store import load_abstraction
 from .outcome import Outcome
-from .parse import parse_sweep
+from .parse import MAX_SWEEP_POINTS, check_number, parse_sweep, warn_unverified
 from .render import fmt_count, fmt_num, print_json, stdout_console
 
 
@@ -28,6 +30,8 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     sweeps: Annotated[list[str] | None, typer.Option("--sweep", help="delta=START:STOP:NUM or eps=A,B,C (repeatable).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="With --sweep: write the bound over (δ, ε) to this PNG.")] = None,
+    no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking the --mdps files against their recorded "
+                                                               "digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
     """The guaranteed probability that the network stays within ε of its abstraction (Thm_1a, Eq_25).
 
@@ -38,6 +42,10 @@ def run(
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
     if plot is not None and not sweeps:
         raise typer.BadParameter("--plot needs --sweep", param_hint="--plot")
+    check_number(eps, "--eps")
+    if mdps is not None and no_verify:
+        warn_unverified(mdps)
+        mdps = load_abstraction(mdps, verify=False)  # type: ignore[assignment]  # a mapping: bound() skips the digests
     s = load_spec(spec)
     rep = check(s, quantization=quantization)  # type: ignore[arg-type]
     if sweeps:
@@ -47,6 +55,9 @@ def run(
             if name in axes:
                 raise SpecError(f"--sweep {name} given twice")
             axes[name] = values
+        if math.prod(len(v) for v in axes.values()) > MAX_SWEEP_POINTS:  # type: ignore[arg-type]
+            raise UsageError(f"--sweep: {' x '.join(str(len(v)) for v in axes.values())} points in all, "  # type: ignore[arg-type]
+                             f"at most {MAX_SWEEP_POINTS:,}")
         rows = sweep(s, axes.get("delta"), axes.get("eps"), horizon=horizon, quantization=quantization,  # type: ignore[arg-type]
                      report=rep)
         if plot is not None:

@@ -8,14 +8,19 @@ error (a bug: please report it); 130 interrupted (Ctrl-C), 128 + n for signal n.
 from __future__ import annotations
 
 import functools
+import inspect
+import signal
 import sys
 import traceback
-from collections.abc import Callable
-from typing import Any
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from types import FrameType
+from typing import Annotated, Any
 
 import typer
 from typer.exceptions import TyperException
 
+from .. import __version__
 from ..errors import CfabsError, InputError, InternalError
 from . import abstract as abstract_cmd
 from . import bound as bound_cmd
@@ -48,6 +53,48 @@ app = typer.Typer(
 )
 
 
+#: signals handled like Ctrl-C (SIGINT): the atomic writers clean up, the exit code is 128 + n
+HANDLED_SIGNALS = tuple(getattr(signal, n) for n in ("SIGTERM", "SIGHUP") if hasattr(signal, n))
+
+
+class Interrupted(KeyboardInterrupt):
+    """Raised by the handler of a termination signal, so that the cleanup of Ctrl-C runs; carries the signal."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _raise_interrupted(signum: int, frame: FrameType | None) -> None:
+    raise Interrupted(signum)
+
+
+@contextmanager
+def signals_as_interrupts() -> Iterator[None]:
+    """While a command runs, SIGTERM and SIGHUP raise :class:`Interrupted` (restored afterwards)."""
+    old = {}
+    for sig in HANDLED_SIGNALS:
+        try:
+            old[sig] = signal.signal(sig, _raise_interrupted)
+        except ValueError:  # not the main thread (e.g. a test runner thread): leave the defaults
+            pass
+    try:
+        yield
+    finally:
+        for sig, h in old.items():
+            signal.signal(sig, h)
+
+
+def interrupt_code(exc: KeyboardInterrupt) -> int:
+    """128 + the signal number (SIGINT, i.e. 130, for a plain Ctrl-C)."""
+    return 128 + int(getattr(exc, "signum", signal.SIGINT))
+
+
+def _debug(ctx: typer.Context | None) -> bool:
+    obj = ctx.find_root().obj if ctx is not None else None
+    return bool(isinstance(obj, dict) and obj.get("debug"))
+
+
 def exit_code(exc: BaseException) -> int:
     """The exit code of an error (``ERROR_CODES``); anything else is an internal error (70)."""
     for cls, code in ERROR_CODES:
@@ -56,31 +103,58 @@ def exit_code(exc: BaseException) -> int:
     return EXIT_INTERNAL
 
 
+_CTX = "cfabs_context"
+
+
 def guarded(fn: Callable[..., Outcome | None]) -> Callable[..., None]:
     """Run a command; map its outcome, cfabs errors, Ctrl-C and unexpected exceptions to exit codes."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> None:
+        ctx = kwargs.pop(_CTX, None)
         try:
-            outcome = fn(*args, **kwargs)
+            with signals_as_interrupts():
+                outcome = fn(*args, **kwargs)
         except (TyperException, typer.Exit, typer.Abort, SystemExit):  # usage errors: typer reports them (exit 2)
             raise
-        except KeyboardInterrupt:
-            print("interrupted", file=sys.stderr)
-            raise typer.Exit(EXIT_INTERRUPTED) from None
+        except KeyboardInterrupt as exc:
+            name = signal.Signals(getattr(exc, "signum", signal.SIGINT)).name
+            print(f"interrupted ({name}); nothing was left half-written", file=sys.stderr)
+            raise typer.Exit(interrupt_code(exc)) from None
         except CfabsError as exc:
             print(f"error: {exc}", file=sys.stderr)
             raise typer.Exit(exit_code(exc)) from None
         except Exception as exc:  # noqa: BLE001 - a bug must never read as "a condition fails" (exit 1)
             print(f"internal error: {type(exc).__name__}: {exc}; please report it", file=sys.stderr)
-            if "--debug" in sys.argv:
+            if _debug(ctx):
                 traceback.print_exc()
             raise typer.Exit(EXIT_INTERNAL) from None
         code = OUTCOME_CODES[outcome or Outcome.OK]
         if code:
             raise typer.Exit(code)
 
+    # typer passes the context (with the global --debug) to a parameter annotated typer.Context
+    sig = inspect.signature(fn, eval_str=True)
+    ctx_param = inspect.Parameter(_CTX, inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context)
+    wrapper.__signature__ = sig.replace(parameters=[ctx_param, *sig.parameters.values()])  # type: ignore[attr-defined]
     return wrapper
+
+
+def _version(value: bool) -> None:
+    if value:
+        print(f"cfabs {__version__}")
+        raise typer.Exit(EXIT_OK)
+
+
+@app.callback()
+def _options(
+    ctx: typer.Context,
+    debug: Annotated[bool, typer.Option("--debug", help="Print the traceback of an internal error (exit 70).")] = False,
+    version: Annotated[bool, typer.Option("--version", callback=_version, is_eager=True,
+                                          help="Print the version and exit.")] = False,
+) -> None:
+    """Options for every command (give them before the command: ``cfabs --debug check spec.yaml``)."""
+    ctx.obj = {"debug": debug}
 
 
 app.command("check")(guarded(check_cmd.run))

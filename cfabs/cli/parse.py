@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import sys
+
 import numpy as np
 
 from ..errors import UsageError
@@ -32,11 +35,45 @@ def parse_sweep(text: str) -> tuple[str, np.ndarray]:
     try:
         if ":" in values:
             a, b, n = values.split(":")
-            arr = np.linspace(float(a), float(b), int(n))
+            lo, hi, num = float(a), float(b), int(n)
+            count = num
+            arr = np.linspace(lo, hi, num) if 0 < num <= MAX_SWEEP_POINTS else np.empty(0)
         else:
             arr = np.array([float(v) for v in values.split(",") if v.strip()])
+            count = arr.size
     except ValueError:
         raise UsageError(f"--sweep {name}: cannot read {values!r}; use start:stop:num or a comma list") from None
+    if count > MAX_SWEEP_POINTS:
+        raise UsageError(f"--sweep {name}: {count:,} points, at most {MAX_SWEEP_POINTS:,} are allowed; "
+                         "use fewer points (start:stop:num)")
     if arr.size == 0 or np.any(~np.isfinite(arr)) or np.any(arr <= 0):
         raise UsageError(f"--sweep {name}: values must be positive and finite, found {values!r}")
     return name, arr
+
+
+#: most points one ``--sweep`` (or the product of two) may have
+MAX_SWEEP_POINTS = 10_000
+
+
+def check_number(value: float | int | None, option: str, *, positive: bool = True,
+                 below: float | None = None) -> None:
+    """``value`` (when given) is finite and > 0 (``positive``) or ≥ 0, and < ``below``; else UsageError naming ``option``."""
+    if value is None:
+        return
+    v = float(value)
+    ok = math.isfinite(v) and (v > 0 if positive else v >= 0) and (below is None or v < below)
+    if not ok:
+        want = ("> 0" if positive else "≥ 0") + ("" if below is None else f" and < {below:g}")
+        raise UsageError(f"{option}: expected a finite number {want}, found {value!r}")
+
+
+def check_count(value: int | None, option: str, minimum: int = 1) -> None:
+    """``value`` (when given) is an integer ≥ ``minimum``; else UsageError naming ``option``."""
+    if value is not None and int(value) < minimum:
+        raise UsageError(f"{option}: expected an integer ≥ {minimum}, found {value}")
+
+
+def warn_unverified(path: object) -> None:
+    """The one line every command prints when ``--no-verify`` skips the digest checks of ``path``."""
+    print(f"warning: --no-verify: the data in {path} are UNVERIFIED (not checked against their recorded digests); "
+          "every number below derived from them is unverified", file=sys.stderr)

@@ -11,7 +11,10 @@ from rich.table import Table
 from ..plot import plot_simulation
 from ..simulate import SimulationReport, simulate
 from ..spec import load_spec
+from ..store import load_abstraction
+from ..store.policies import load_policies
 from .outcome import Outcome
+from .parse import check_number, warn_unverified
 from .render import fmt_num, print_json, stdout_console
 
 
@@ -27,6 +30,8 @@ def run(
                                                                "external input of the network (comma list).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="Write sample trajectories and the distance distribution here.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
+    no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking --mdps and --policies files against their "
+                                                               "recorded digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
     """Run the concrete network beside its abstraction, coupled as in the proofs, and test the Eq_25 bound.
 
@@ -42,6 +47,14 @@ def run(
         raise typer.BadParameter(f"{policies} is not a directory", param_hint="--policies")
     if mdps is not None and not mdps.is_dir():
         raise typer.BadParameter(f"{mdps} is not a directory", param_hint="--mdps")
+    check_number(eps, "--eps")
+    if no_verify:  # mappings: simulate() takes them as given, without the digest checks
+        if mdps is not None:
+            warn_unverified(mdps)
+            mdps = load_abstraction(mdps, verify=False)  # type: ignore[assignment]
+        if policies is not None:
+            warn_unverified(policies)
+            policies = load_policies(policies, verify=False)[0]  # type: ignore[assignment]
     fixed = None
     if input_ is not None:
         try:

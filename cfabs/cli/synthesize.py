@@ -14,6 +14,7 @@ from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
 from ..plot import plot_policies
 from ..spec import load_spec
+from ..store.atomic import check_writable
 from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
@@ -40,6 +41,8 @@ def run(
     max_memory: Annotated[str | None, typer.Option("--max-memory", help="Hold an MDP in memory when its dense array fits "
                                                                         "this (default 512M); otherwise stream it from disk.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
+    no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking the MDP files against their recorded "
+                                                               "digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
     """Safety controllers per subsystem by max-min dynamic programming on its MDP (convention 9).
 
@@ -59,6 +62,7 @@ def run(
                                  param_hint="--mdps")
     if out.exists() and not force:
         raise SynthesisError(f"{out} exists; pass --force to replace it")
+    check_writable(out)
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
     console = stdout_console()
     s = load_spec(spec)
@@ -75,7 +79,8 @@ def run(
     t0 = time.perf_counter()
     try:
         result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress)
+                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress,
+                            verify=not no_verify)
     finally:
         progress.stop()
     result.write(out, force=force)

@@ -23,6 +23,7 @@ class FittedMDPs:
     mdps: Mapping[str, MDP]
     manifest_sha256: str | None
     source: str
+    verified: bool = True
 
 
 def _manifest_digest(d: Path) -> str | None:
@@ -31,12 +32,14 @@ def _manifest_digest(d: Path) -> str | None:
 
 
 def open_mdps(mdps: str | Path | Mapping[str, MDP], subsystems: Sequence[AuxSubsystem], spec: Spec, M: int, *,
-              same_spec: bool = False) -> FittedMDPs:
+              same_spec: bool = False, verify: bool = True) -> FittedMDPs:
     """Open (a directory) or take (a mapping) the MDPs of ``subsystems`` and check that they fit.
 
     Fits means: the manifest's M and each subsystem's identity (``subsystem_key``: dynamics,
     noise, inputs, grids) match, every subsystem is covered and every shape matches. With
-    ``same_spec`` the manifest must also record this spec's text hash (policies record it).
+    ``same_spec`` the manifest must also record this spec's text hash (policies record it). A directory's
+    data files are checked against their recorded digests unless ``verify`` is False
+    (``FittedMDPs.verified`` then says so; an in-memory mapping counts as verified).
 
     Raises
     ------
@@ -48,11 +51,11 @@ def open_mdps(mdps: str | Path | Mapping[str, MDP], subsystems: Sequence[AuxSubs
         if not (d / MANIFEST).is_file():
             raise DataError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create it with "
                             f"`cfabs abstract {spec.source or 'SPEC'} --out {d}`", str(d))
-        ab: Mapping[str, MDP] = load_abstraction(d)
+        ab: Mapping[str, MDP] = load_abstraction(d, verify=verify)
         digest, source = _manifest_digest(d), f"mdps:{d}"
     else:
-        ab, source = mdps, "given"
         path = getattr(mdps, "path", None)
+        ab, source = mdps, ("given" if path is None else f"mdps:{path}")
         digest = _manifest_digest(Path(path)) if path is not None else None
     man = getattr(ab, "manifest", None)
     if isinstance(man, Mapping):
@@ -64,7 +67,10 @@ def open_mdps(mdps: str | Path | Mapping[str, MDP], subsystems: Sequence[AuxSubs
         if tuple(ab[a.name].shape) != tuple(a.mdp_shape()):
             raise DataError(f"MDP of {a.name!r} has shape {tuple(ab[a.name].shape)}, the spec implies "
                             f"{a.mdp_shape()}; rebuild it with `cfabs abstract`")
-    return FittedMDPs(mdps=ab, manifest_sha256=digest, source=source)
+    verified = bool(getattr(ab, "verified", True))
+    if not verified:
+        source += " (UNVERIFIED: data digests not checked, --no-verify)"
+    return FittedMDPs(mdps=ab, manifest_sha256=digest, source=source, verified=verified)
 
 
 def _check_manifest(man: Mapping[str, object], subsystems: Sequence[AuxSubsystem], spec: Spec, M: int, source: str,

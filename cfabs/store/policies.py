@@ -8,13 +8,16 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from ..errors import DataError, SynthesisError
 from ..spec import Spec
 from .atomic import write_dir_atomic
+from .digest import file_digest, verify_file
+from .manifest import MAX_MANIFEST_BYTES, Digest, _located, _no_constant, confined
 from .sizing import MANIFEST
 
 POLICY_MANIFEST = "manifest.json"
@@ -40,6 +43,47 @@ def write_policy_dir(out: str | Path, fill: Callable[[Path], None], *, force: bo
     return Path(out)
 
 
+class _PolicyEntry(BaseModel):
+    model_config = ConfigDict(extra="allow")
+    file: str = Field(min_length=1)
+
+
+class _PolicyManifest(BaseModel):
+    """The fields of a policy manifest that readers rely on (the rest is informational)."""
+
+    model_config = ConfigDict(extra="allow")
+    cfabs_policies: Literal[1] = 1
+    spec_hash: str
+    M: int = Field(1, ge=1, strict=True)
+    horizon: int = Field(ge=1, strict=True)
+    epsilon: float | None = Field(None, ge=0, allow_inf_nan=False)
+    subsystems: dict[str, _PolicyEntry] = Field(min_length=1)
+    digests: dict[str, Digest] | None = None
+
+
+def write_policy_manifest(d: Path, manifest: dict[str, Any]) -> None:
+    """Write ``manifest`` as ``d/manifest.json``, adding the digest of every policy file (:mod:`.digest`)."""
+    files = sorted({str(e["file"]) for e in manifest["subsystems"].values()})
+    out = dict(manifest, digests={f: file_digest(d / f) for f in files})
+    with open(d / POLICY_MANIFEST, "w", encoding="utf-8") as f:
+        json.dump(out, f, indent=1, allow_nan=False)
+
+
+def _parse(mf: Path) -> tuple[dict[str, Any], _PolicyManifest]:
+    try:
+        if mf.stat().st_size > MAX_MANIFEST_BYTES:
+            raise DataError(f"larger than {MAX_MANIFEST_BYTES} bytes; not a cfabs policy manifest", str(mf))
+        raw = json.loads(mf.read_bytes().decode("utf-8"), parse_constant=_no_constant)
+    except DataError:
+        raise
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise DataError(f"invalid JSON: {exc}", str(mf)) from None
+    try:
+        return raw, _PolicyManifest.model_validate(raw)
+    except ValidationError as exc:
+        raise DataError(_located(exc), str(mf)) from None
+
+
 @dataclass
 class PolicySet:
     """Policies read from a directory: manifest and per-subsystem arrays (identical subsystems share arrays)."""
@@ -49,51 +93,60 @@ class PolicySet:
     policy: dict[str, np.ndarray]
     inputs: dict[str, np.ndarray]
     value: dict[str, np.ndarray]
+    verified: bool = True
 
     @property
     def horizon(self) -> int:
         return int(self.manifest["horizon"])
 
 
-def read_policies(path: str | Path, spec: Spec | None = None, mdps: str | Path | None = None) -> PolicySet:
+def read_policies(path: str | Path, spec: Spec | None = None, mdps: str | Path | None = None, *,
+                  verify: bool = True) -> PolicySet:
     """Read ``policies/`` and check it against ``spec`` (and the MDP directory ``mdps``) by hash.
+
+    The manifest is validated (schema, file names confined to the directory) and, with ``verify``
+    (default), every policy file is checked against its recorded digest before it is read.
 
     Raises
     ------
     DataError
-        Missing or malformed files, or a spec / MDP manifest hash that differs from the one recorded.
+        Missing or malformed files, a digest mismatch, or a spec / MDP manifest hash that differs from the one recorded.
     """
     d = Path(path)
     mf = d / POLICY_MANIFEST
     if not mf.is_file():
         raise DataError(f"{d} holds no policies ({POLICY_MANIFEST} missing); create them with `cfabs synthesize`",
-                                  str(d))
-    try:
-        man = json.loads(mf.read_text(encoding="utf-8"))
-        entries = man["subsystems"]
-    except (OSError, ValueError, KeyError) as exc:
-        raise DataError(f"cannot read {mf}: {exc}", str(mf)) from None
-    if spec is not None and man.get("spec_hash") != spec.text_hash:
+                        str(d))
+    man, model = _parse(mf)
+    if spec is not None and model.spec_hash != spec.text_hash:
         raise DataError(f"the policies in {d} were synthesized for another spec (sha256 "
-                                  f"{str(man.get('spec_hash'))[:12]}…, this spec {spec.text_hash[:12]}…); run "
-                                  "`cfabs synthesize` again", str(mf))
+                        f"{model.spec_hash[:12]}…, this spec {spec.text_hash[:12]}…); run "
+                        "`cfabs synthesize` again", str(mf))
     if mdps is not None:
         got = hashlib.sha256((Path(mdps) / MANIFEST).read_bytes()).hexdigest()
         if man.get("mdp_manifest_hash") != got:
             raise DataError(f"the policies in {d} were synthesized on other MDPs than {mdps}; run "
-                                      "`cfabs synthesize` again", str(mf))
+                            "`cfabs synthesize` again", str(mf))
+    paths = {e.file: confined(d, e.file, mf) for e in model.subsystems.values()}
+    if verify:
+        if model.digests is None:
+            raise DataError("the manifest records no digests, so the policies cannot be verified; run "
+                            "`cfabs synthesize` again (or pass --no-verify)", str(mf))
+        for f, p in paths.items():
+            if f not in model.digests:
+                raise DataError(f"no digest recorded for {f!r}", str(mf))
+            verify_file(p, model.digests[f].model_dump())
     cache: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
     pol, inp, val = {}, {}, {}
-    for name, e in entries.items():
-        f = str(e.get("file", ""))
-        if f not in cache:
+    for name, e in model.subsystems.items():
+        if e.file not in cache:
             try:
-                with np.load(d / f, allow_pickle=False) as z:
-                    cache[f] = (np.asarray(z["policy"]), np.asarray(z["inputs"], dtype=float), np.asarray(z["value"]))
-            except (OSError, ValueError, KeyError) as exc:
-                raise DataError(f"cannot read the policy of {name!r} ({d / f}): {exc}", str(mf)) from None
-        pol[name], inp[name], val[name] = cache[f]
-    return PolicySet(path=d, manifest=man, policy=pol, inputs=inp, value=val)
+                with np.load(paths[e.file], allow_pickle=False) as z:
+                    cache[e.file] = (np.asarray(z["policy"]), np.asarray(z["inputs"], dtype=float), np.asarray(z["value"]))
+            except (OSError, ValueError, KeyError, EOFError, TypeError) as exc:
+                raise DataError(f"cannot read the policy of {name!r}: {exc}", str(paths[e.file])) from None
+        pol[name], inp[name], val[name] = cache[e.file]
+    return PolicySet(path=d, manifest=man, policy=pol, inputs=inp, value=val, verified=verify)
 
 
 @dataclass(frozen=True)
@@ -115,7 +168,7 @@ class Policy:
     value: np.ndarray | None = None
 
 
-def load_policies(path: str | Path) -> tuple[dict[str, Policy], dict[str, Any]]:
+def load_policies(path: str | Path, *, verify: bool = True) -> tuple[dict[str, Policy], dict[str, Any]]:
     """Read ``policies/manifest.json`` and each subsystem's ``.npz``.
 
     Returns
@@ -127,7 +180,7 @@ def load_policies(path: str | Path) -> tuple[dict[str, Policy], dict[str, Any]]:
     DataError
         Missing or malformed manifest or policy files.
     """
-    ps = read_policies(path)  # the one reader of the synthesize contract
+    ps = read_policies(path, verify=verify)  # the one reader of the synthesize contract
     out: dict[str, Policy] = {}
     for name, pol in ps.policy.items():
         pol = np.asarray(pol)

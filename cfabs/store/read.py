@@ -10,10 +10,12 @@ from pathlib import Path
 import numpy as np
 
 from ..dp import stream_q_values, worst_case_exit
-from ..errors import AbstractionError
+from ..errors import AbstractionError, DataError
 from ..grid import BoxGrid, InternalGrid
 from ..lift import AuxSubsystem
 from ..mdp import KernelPlan, make_plan, single_transition
+from .digest import verify_file
+from .manifest import confined, parse_manifest
 from .npyio import NpyFile, plan_from_arrays
 from .sizing import DEFAULT_FORMAT, MANIFEST, check_format, storage_format
 from .workers import sparse_pieces
@@ -260,8 +262,8 @@ def build_abstraction(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, cutoff
 class Abstraction(Mapping[str, SubsystemMDP]):
     """A loaded output directory: subsystem name -> :class:`SubsystemMDP`; ``.manifest`` holds the JSON."""
 
-    def __init__(self, path: Path, manifest: dict, subs: dict[str, SubsystemMDP]):
-        self.path, self.manifest, self._subs = path, manifest, subs
+    def __init__(self, path: Path, manifest: dict, subs: dict[str, SubsystemMDP], verified: bool = False):
+        self.path, self.manifest, self._subs, self.verified = path, manifest, subs, verified
 
     def __getitem__(self, k: str) -> SubsystemMDP:
         return self._subs[k]
@@ -273,49 +275,83 @@ class Abstraction(Mapping[str, SubsystemMDP]):
         return len(self._subs)
 
 
-def load_abstraction(path: str | Path) -> Abstraction:
+def load_abstraction(path: str | Path, *, verify: bool = True) -> Abstraction:
     """Open an output directory of ``cfabs abstract``: a mapping subsystem name -> :class:`SubsystemMDP`.
 
-    Data are read lazily with ``pread``; subsystems sharing files share one backend.
+    The manifest is validated (:mod:`.manifest`: types, finite non-negative error bounds, shapes, file
+    names confined to the directory) and, with ``verify`` (default), every data file is checked against
+    the digest recorded when it was written (:mod:`.digest`) before anything is read from it.
+    ``Abstraction.verified`` says which. Data are read lazily with ``pread``; subsystems sharing files
+    share one backend.
+
+    Raises
+    ------
+    DataError
+        Not an abstraction, an invalid manifest, a missing, truncated or modified file, a bad header.
     """
     d = Path(path)
     mf = d / MANIFEST
     if not mf.is_file():
-        raise AbstractionError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create one with `cfabs abstract`")
-    manifest = json.loads(mf.read_text())
+        raise DataError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create one with `cfabs abstract`", str(d))
+    man = parse_manifest(mf)
+    paths = {f: confined(d, f, mf) for s in man.subsystems for f in s.files}
+    if verify:
+        if man.digests is None:
+            raise DataError(f"version {man.cfabs_abstraction} manifest records no digests, so its data cannot be "
+                            "verified; rebuild with `cfabs abstract` (or pass --no-verify)", str(mf))
+        for f, p in paths.items():
+            verify_file(p, man.digests[f].model_dump())
+    manifest = json.loads(mf.read_text(encoding="utf-8"))
     backends: dict[str, object] = {}
     subs: dict[str, SubsystemMDP] = {}
-    for s in manifest["subsystems"]:
-        shape = tuple(s["shape"])
-        fmt = s["format"]
-        files = s["files"]
-        if s["group"] not in backends:
-            if fmt == "lattice":
-                with np.load(d / files[0]) as z:
-                    plan = plan_from_arrays(dict(z))
-                arrays = [(NpyFile(d / files[1 + 2 * k]), NpyFile(d / files[2 + 2 * k])) for k in range(len(plan.axes))]
-                backends[s["group"]] = LatticeBackend(plan, arrays)
-            elif fmt == "dense":
-                backends[s["group"]] = DenseBackend(NpyFile(d / files[0]))
-            elif fmt == "sparse":
-                backends[s["group"]] = CSRBackend(shape, *(NpyFile(d / f) for f in files[:3]))
-            elif fmt == "prism":
-                backends[s["group"]] = LazyPrism(shape, d / files[0])
-            else:
-                raise AbstractionError(f"{mf}: unknown format {fmt!r}")
-        sg = s["state_grid"]
-        ig = s["internal_grid"]
-        state_grid = BoxGrid(lo=np.array(sg["lo"], dtype=float), widths=np.array(sg["widths"], dtype=float),
-                             counts=np.array(sg["counts"], dtype=np.int64))
-        internal_grid = InternalGrid(starts=np.array(ig["starts"], dtype=float), steps=np.array(ig["steps"], dtype=float),
-                                     counts=np.array(ig["counts"], dtype=np.int64), errors=np.zeros(len(ig["counts"])),
-                                     exact=bool(ig["exact"]))
-        inputs = np.array(s["inputs"], dtype=float).reshape(len(s["inputs"]), s["input_dim"])
-        subs[s["name"]] = SubsystemMDP(s["name"], fmt, shape, state_grid, internal_grid, inputs, backends[s["group"]],
-                                       truncation=s["truncation"],
-                                       error_bound=s.get("error_bound", s.get("lattice_error_bound", 0.0)),
-                                       noise_cov=np.array(s["noise_cov"]))
-    return Abstraction(d, manifest, subs)
+    for s in man.subsystems:
+        if s.group not in backends:
+            backends[s.group] = _backend(s.format, tuple(s.shape), [paths[f] for f in s.files], len(s.state_grid.counts))
+        sg, ig = s.state_grid, s.internal_grid
+        state_grid = BoxGrid(lo=np.array(sg.lo, dtype=float), widths=np.array(sg.widths, dtype=float),
+                             counts=np.array(sg.counts, dtype=np.int64))
+        internal_grid = InternalGrid(starts=np.array(ig.starts, dtype=float), steps=np.array(ig.steps, dtype=float),
+                                     counts=np.array(ig.counts, dtype=np.int64), errors=np.zeros(len(ig.counts)),
+                                     exact=bool(ig.exact))
+        inputs = np.array(s.inputs, dtype=float).reshape(len(s.inputs), s.input_dim)
+        subs[s.name] = SubsystemMDP(s.name, s.format, tuple(s.shape), state_grid, internal_grid, inputs,
+                                    backends[s.group], truncation=s.truncation, error_bound=s.error_bound,
+                                    noise_cov=np.array(s.noise_cov))
+    return Abstraction(d, manifest, subs, verified=verify)
+
+
+def _backend(fmt: str, shape: tuple[int, ...], files: list[Path], ndim: int) -> object:
+    """The reader of one group's files; a bad .npy/.npz header or a shape that does not fit -> DataError."""
+    def npy(p: Path, rows: int | None = None) -> NpyFile:
+        try:
+            f = NpyFile(p)
+        except (OSError, ValueError, AbstractionError) as exc:
+            raise DataError(f"not a readable .npy file: {exc}", str(p)) from None
+        if rows is not None and (not f.shape or f.shape[0] != rows):
+            raise DataError(f"holds an array of shape {f.shape}, expected {rows} rows", str(p))
+        return f
+
+    if fmt == "lattice":
+        try:
+            with np.load(files[0], allow_pickle=False) as z:
+                plan = plan_from_arrays(dict(z))
+        except (OSError, ValueError, KeyError, TypeError, EOFError) as exc:
+            raise DataError(f"not a readable lattice plan: {exc}", str(files[0])) from None
+        if tuple(plan.shape) != shape or len(files) != 1 + 2 * len(plan.axes):
+            raise DataError(f"plan of shape {plan.shape} with {len(plan.axes)} axes does not fit the manifest "
+                            f"(shape {shape}, {len(files)} files)", str(files[0]))
+        return LatticeBackend(plan, [(npy(files[1 + 2 * k]), npy(files[2 + 2 * k])) for k in range(len(plan.axes))])
+    if fmt == "dense":
+        f = npy(files[0], shape[0])
+        if f.shape != shape or f.dtype != np.float64:
+            raise DataError(f"holds {f.dtype} {f.shape}, the manifest says float64 {shape}", str(files[0]))
+        return DenseBackend(f)
+    if fmt == "sparse":
+        ip = npy(files[0])
+        if ip.shape != (shape[0] * shape[1] * shape[2] + 1,):
+            raise DataError(f"indptr of shape {ip.shape} does not fit the MDP shape {shape}", str(files[0]))
+        return CSRBackend(shape, ip, npy(files[1]), npy(files[2]))
+    return LazyPrism(shape, files[0])
 
 
 class LazyPrism:
@@ -324,7 +360,10 @@ class LazyPrism:
 
     def _get(self) -> PrismBackend:
         if self._csr is None:
-            self._csr = PrismBackend(self.shape, self.tra)
+            try:
+                self._csr = PrismBackend(self.shape, self.tra)
+            except (OSError, ValueError, IndexError) as exc:
+                raise DataError(f"not a readable PRISM transition file: {exc}", str(self.tra)) from None
         return self._csr
 
     def rows(self, xs: int, xe: int) -> np.ndarray:

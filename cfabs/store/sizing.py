@@ -10,7 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from ..errors import AbstractionError
+from ..errors import AbstractionError, UsageError
 from ..lift import AuxSubsystem, LiftedNetwork
 from ..mdp import CorrelatedPlan, KernelPlan, make_plan
 from .identity import exact_key, sharing_error, subsystem_key
@@ -325,6 +325,6 @@ def check_plan(plan: AbstractionPlan, *, max_entries: int = DEFAULT_MAX_ENTRIES,
         parent = out.resolve().parent
         free = shutil.disk_usage(parent if parent.exists() else Path.cwd()).free
         if plan.disk_bytes > free:
-            raise AbstractionError(
-                f"the output needs about {fmt_bytes(plan.disk_bytes)} on disk, {fmt_bytes(free)} free under {parent}; "
+            raise UsageError(
+                f"--out: the output needs about {fmt_bytes(plan.disk_bytes)} on disk, {fmt_bytes(free)} free under {parent}; "
                 "use the lattice format, --format sparse with a --cutoff, or coarser grids")

@@ -19,6 +19,7 @@ import numpy as np
 from ..errors import AbstractionError
 from ..mdp import KernelPlan
 from . import npyio
+from .digest import hash_bytes
 from .npyio import DIRECT_ALIGN, aligned_buffer, pwrite_all
 
 
@@ -158,13 +159,14 @@ def _compute(job: Job, task: Task, buf: dict) -> tuple[int, object]:
             args = (files["P"], buf.pop("mm"), off % DIRECT_ALIGN, off, entries * 8)
             if buf.get("defer"):
                 return entries, _DeferredWrite(args)
-            return entries, write_direct(*args)
+            return entries, write_direct_hashed(*args)
+        seg = (off, entries * 8, hash_bytes(memoryview(np.ascontiguousarray(P)).cast("B")))
         fd = os.open(files["P"], os.O_WRONLY)
         try:
             pwrite_all(fd, P, off)
         finally:
             os.close(fd)
-        return entries, None
+        return entries, (None, [], seg)
     if fmt == "sparse":
         return entries, sparse_pieces(P.reshape(-1, nxp), job.cutoff, scratch=True)
     return entries, _prism_text(P, task.xs, nw, nu, ws)
@@ -210,11 +212,36 @@ def write_direct(path: str, mm: mmap.mmap, shift: int, off: int, n: int) -> tupl
     return None, ends
 
 
+def write_direct_hashed(path: str, mm: mmap.mmap, shift: int, off: int,
+                        n: int) -> tuple[str | None, list[tuple[int, bytes]], tuple[int, int, str]]:
+    """:func:`write_direct`, plus the digest segment ``(off, n, hexdigest)`` of the chunk's bytes (store.digest)."""
+    seg = (off, n, hash_bytes(memoryview(mm)[shift:shift + n]))
+    why, ends = write_direct(path, mm, shift, off, n)
+    return why, ends, seg
+
+
 @dataclass(frozen=True)
 class _DeferredWrite:
     """A direct write :func:`_compute` leaves to the worker's writer thread (arguments of :func:`write_direct`)."""
 
     args: tuple
+
+
+#: errno values meaning "the disk (or quota) is full": one line for the user, not a worker traceback
+NO_SPACE = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG)
+
+
+def _failure(tid: int, exc: BaseException) -> tuple[int, str, str]:
+    """What a worker reports for an exception: ``nospace`` with one line for a full disk, else the traceback."""
+    if isinstance(exc, OSError) and exc.errno in NO_SPACE:
+        return tid, "nospace", f"{exc.strerror or exc} ({exc.filename or 'output file'})"
+    return tid, "error", traceback.format_exc()
+
+
+def no_space_error(exc: OSError) -> AbstractionError:
+    """The one-line AbstractionError (exit 1) for a disk that filled during a write."""
+    return AbstractionError(f"the disk filled while writing ({exc.strerror or exc}: {exc.filename or 'output'}); "
+                            "nothing was kept; free space or choose another --out")
 
 
 def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
@@ -224,6 +251,9 @@ def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
     the next chunk is computed into the other of two buffers; a chunk is reported once written.
     """
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and cleans up
+    for name in ("SIGTERM", "SIGHUP"):  # not the parent's handlers (cli.main): a signal ends a worker at once
+        if hasattr(signal, name):
+            signal.signal(getattr(signal, name), signal.SIG_DFL)
     buf: dict = {"defer": True}
     parent = os.getppid()
     pool = ThreadPoolExecutor(max_workers=1)
@@ -234,8 +264,8 @@ def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
             t, e, fut = inflight.pop()
             try:
                 payload = fut.result()
-            except BaseException:  # noqa: BLE001 - reported to the parent, which raises
-                results.put((t.tid, "error", traceback.format_exc()))
+            except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises
+                results.put(_failure(t.tid, exc))
                 return False
             results.put((t.tid, "ok", (e, payload)))
         return True
@@ -255,13 +285,13 @@ def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
                 return
             try:
                 entries, payload = _compute(job, task, buf)
-            except BaseException:  # noqa: BLE001 - reported to the parent, which raises
-                results.put((task.tid, "error", traceback.format_exc()))
+            except BaseException as exc:  # noqa: BLE001 - reported to the parent, which raises
+                results.put(_failure(task.tid, exc))
                 return
             if not flush():  # the previous chunk's write (its buffer is the next one to compute into)
                 return
             if isinstance(payload, _DeferredWrite):
-                inflight.append((task, entries, pool.submit(write_direct, *payload.args)))
+                inflight.append((task, entries, pool.submit(write_direct_hashed, *payload.args)))
             else:
                 results.put((task.tid, "ok", (entries, payload)))
     finally:
@@ -300,6 +330,9 @@ def run_tasks(job: Job, tasks: list[Task], workers: int, on_result: Callable[[Ta
                     raise AbstractionError(f"a worker process died (exit code {dead[0].exitcode}); "
                                            "try fewer --workers or a lower --max-memory") from None
                 continue
+            if kind == "nospace":
+                raise AbstractionError(f"the disk filled while writing ({data}); nothing was kept; free space or "
+                                       "choose another --out") from None
             if kind == "error":
                 raise AbstractionError(f"a worker failed on chunk {tid}:\n{data}")
             pending[tid] = data

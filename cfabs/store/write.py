@@ -16,7 +16,9 @@ import numpy as np
 from ..errors import AbstractionError
 from ..lift import AuxSubsystem, LiftedNetwork, lift
 from ..spec import Spec, load_spec
-from .atomic import write_dir_atomic
+from .atomic import check_writable, write_dir_atomic
+from .digest import file_digest
+from .manifest import MANIFEST_VERSION
 from .npyio import DIRECT_ALIGN, create_npy, npy_header, plan_arrays, probe_direct, pwrite_all
 from .sizing import (
     DEFAULT_CHUNK_BYTES,
@@ -31,7 +33,7 @@ from .sizing import (
     plan_abstraction,
     storage_format,
 )
-from .workers import Job, Task, run_tasks
+from .workers import NO_SPACE, Job, Task, no_space_error, run_tasks
 
 
 def init_cells(lifted: LiftedNetwork, members: list[AuxSubsystem]) -> list[int]:
@@ -232,7 +234,13 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
             json.dump(manifest, f, indent=1)
         return manifest
 
-    manifest = write_dir_atomic(out, fill, force=force, error=AbstractionError)
+    check_writable(out)
+    try:
+        manifest = write_dir_atomic(out, fill, force=force, error=AbstractionError)
+    except OSError as exc:
+        if exc.errno in NO_SPACE:
+            raise no_space_error(exc) from None
+        raise
     return BuildResult(out=out, plan=plan, manifest=manifest, seconds=time.perf_counter() - t0)
 
 
@@ -261,6 +269,7 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
     job = Job(format=fmt, plans=tuple(g.plan for g in plan.groups), files=tuple(files), cutoff=cutoff,
                formats=tuple(fmts))
 
+    segments: dict[str, list[tuple[int, int, str]]] = {}  # dense file -> digest segments hashed by the workers
     end_fds: dict[int, int] = {}  # buffered descriptors for the unaligned ends of directly written chunks
 
     def on_result(task: Task, entries: int, payload) -> None:
@@ -268,8 +277,9 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
         w = writers[task.group]
         if w is not None:
             w.add(payload)
-        elif payload is not None:  # dense, direct I/O: (fallback reason or None, [(offset, bytes)])
-            why, ends = payload
+        elif payload is not None:  # dense: (fallback reason or None, [(offset, bytes)], digest segment)
+            why, ends, seg = payload
+            segments.setdefault(files[task.group]["P"], []).append(seg)
             if why and not files[task.group]["io_fallback"]:
                 files[task.group]["io"], files[task.group]["io_fallback"] = "buffered", why
             if ends and task.group not in end_fds:
@@ -291,7 +301,9 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
         if w is not None:
             w.close()
     truncations = [w.truncation if w is not None and fmt == "sparse" else 0.0 for w in writers]
-    return _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
+    manifest = _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
+    manifest["digests"] = {n: file_digest(d / n, segments=segments.get(str(d / n), ())) for gn in names for n in gn}
+    return manifest
 
 
 def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: list[dict[str, Any]], fmts: list[str],
@@ -325,7 +337,7 @@ def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: lis
                 "io": files[gi].get("io", "buffered"), "io_fallback": files[gi].get("io_fallback"),
             })
     spec = lifted.spec
-    return {"cfabs_abstraction": 1, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
+    return {"cfabs_abstraction": MANIFEST_VERSION, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
                                              "sha256": spec.text_hash},
             "M": lifted.M, "format": plan.format, "entries": plan.entries,
             "entries_all_subsystems": sum(len(g.members) * g.est.entries for g in plan.groups),
