@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 from pathlib import Path
@@ -45,6 +46,14 @@ class Digest(_Strict):
             if seg[0] < 0 or seg[1] < 0:
                 raise ValueError(f"segment offsets and lengths must be ≥ 0, found {seg!r}")
         return v
+
+
+def safe_name(name: str) -> str:
+    """``name`` if it is a relative path inside a directory (no absolute path, ``..``, NUL), else ValueError."""
+    p = Path(name)
+    if not name or p.is_absolute() or ".." in p.parts or "\0" in name:
+        raise ValueError(f"file name {name!r} leaves the directory (absolute, '..' or empty)")
+    return name
 
 
 class StateGrid(_Strict):
@@ -114,6 +123,13 @@ class Subsystem(_Strict):
             _finite(v)
         return v
 
+    @field_validator("files")
+    @classmethod
+    def _names(cls, v: list[str]) -> list[str]:
+        for name in v:
+            safe_name(name)
+        return v
+
     @model_validator(mode="after")
     def _shapes(self) -> Subsystem:
         nx, nw, nu, nxp = self.shape
@@ -148,19 +164,37 @@ class Manifest(_Strict):
     subsystems: list[Subsystem] = Field(min_length=1)
     seconds: float | None = None
     digests: dict[str, Digest] | None = None
+    manifest_digest: str | None = None
 
     @model_validator(mode="after")
     def _files(self) -> Manifest:
         names = [s.name for s in self.subsystems]
         if len(set(names)) != len(names):
             raise ValueError("subsystem names must be unique")
-        if self.cfabs_abstraction >= 2 and self.digests is None:
-            raise ValueError("version 2 manifests record the digests of their files")
+        if self.cfabs_abstraction >= 2 and (self.digests is None or self.manifest_digest is None):
+            raise ValueError("version 2 manifests record the digests of their files and of themselves")
         if self.digests is not None:
             missing = sorted({f for s in self.subsystems for f in s.files} - set(self.digests))
             if missing:
                 raise ValueError(f"no digest recorded for {missing[:3]}")
         return self
+
+
+def manifest_digest(m: dict[str, Any]) -> str:
+    """sha256 of the canonical JSON of ``m`` without its ``manifest_digest`` (hand edits of a manifest show)."""
+    body = {k: v for k, v in m.items() if k != "manifest_digest"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()).hexdigest()
+
+
+def check_manifest_digest(m: dict[str, Any], path: Path) -> None:
+    """DataError unless ``m`` records the digest of its own content (see :func:`manifest_digest`)."""
+    want = m.get("manifest_digest")
+    if want is None:
+        raise DataError("the manifest records no digest of itself, so it cannot be verified; write it again "
+                        "(or pass --no-verify)", str(path))
+    if manifest_digest(m) != want:
+        raise DataError("modified after it was written (its manifest_digest does not match its content); "
+                        "rebuild the directory (or pass --no-verify)", str(path))
 
 
 def _located(exc: ValidationError) -> list[SpecIssue]:
@@ -171,8 +205,9 @@ def _located(exc: ValidationError) -> list[SpecIssue]:
     return out
 
 
-def parse_manifest(path: Path) -> Manifest:
-    """Read and validate ``path`` (a ``manifest.json``); DataError naming the file and field otherwise."""
+def parse_manifest(path: Path) -> tuple[dict[str, Any], Manifest]:
+    """Read and validate ``path`` (a ``manifest.json``): the raw dict and the model; DataError naming the file and
+    field otherwise."""
     try:
         if not path.is_file():
             raise DataError("missing or not a regular file", str(path))
@@ -184,7 +219,7 @@ def parse_manifest(path: Path) -> Manifest:
             raise
         raise DataError(f"invalid JSON: {exc}", str(path)) from None
     try:
-        return Manifest.model_validate(raw)
+        return raw, Manifest.model_validate(raw)
     except ValidationError as exc:
         raise DataError(_located(exc), str(path)) from None
 
@@ -195,10 +230,10 @@ def _no_constant(name: str) -> float:
 
 def confined(d: Path, name: str, manifest: Path) -> Path:
     """``d / name`` when it stays inside ``d`` (no absolute path, ``..`` or symlink leading out), else DataError."""
-    p = Path(name)
-    if not name or p.is_absolute() or ".." in p.parts or "\0" in name:
-        raise DataError(f"file name {name!r} leaves the directory (absolute, '..' or empty)", str(manifest))
-    full = d / p
+    try:
+        full = d / safe_name(name)
+    except ValueError as exc:
+        raise DataError(str(exc), str(manifest)) from None
     try:
         real, base = full.resolve(), d.resolve()
     except (OSError, RuntimeError) as exc:

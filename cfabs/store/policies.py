@@ -17,7 +17,15 @@ from ..errors import DataError, SynthesisError
 from ..spec import Spec
 from .atomic import write_dir_atomic
 from .digest import file_digest, verify_file
-from .manifest import MAX_MANIFEST_BYTES, Digest, _located, _no_constant, confined
+from .manifest import (
+    MAX_MANIFEST_BYTES,
+    Digest,
+    _located,
+    _no_constant,
+    check_manifest_digest,
+    confined,
+    manifest_digest,
+)
 from .sizing import MANIFEST
 
 POLICY_MANIFEST = "manifest.json"
@@ -65,6 +73,7 @@ def write_policy_manifest(d: Path, manifest: dict[str, Any]) -> None:
     """Write ``manifest`` as ``d/manifest.json``, adding the digest of every policy file (:mod:`.digest`)."""
     files = sorted({str(e["file"]) for e in manifest["subsystems"].values()})
     out = dict(manifest, digests={f: file_digest(d / f) for f in files})
+    out["manifest_digest"] = manifest_digest(out)
     with open(d / POLICY_MANIFEST, "w", encoding="utf-8") as f:
         json.dump(out, f, indent=1, allow_nan=False)
 
@@ -129,6 +138,7 @@ def read_policies(path: str | Path, spec: Spec | None = None, mdps: str | Path |
                             "`cfabs synthesize` again", str(mf))
     paths = {e.file: confined(d, e.file, mf) for e in model.subsystems.values()}
     if verify:
+        check_manifest_digest(man, mf)
         if model.digests is None:
             raise DataError("the manifest records no digests, so the policies cannot be verified; run "
                             "`cfabs synthesize` again (or pass --no-verify)", str(mf))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import os
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -15,7 +14,7 @@ from ..grid import BoxGrid, InternalGrid
 from ..lift import AuxSubsystem
 from ..mdp import KernelPlan, make_plan, single_transition
 from .digest import verify_file
-from .manifest import confined, parse_manifest
+from .manifest import check_manifest_digest, confined, parse_manifest
 from .npyio import NpyFile, plan_from_arrays
 from .sizing import DEFAULT_FORMAT, MANIFEST, check_format, storage_format
 from .workers import sparse_pieces
@@ -293,15 +292,15 @@ def load_abstraction(path: str | Path, *, verify: bool = True) -> Abstraction:
     mf = d / MANIFEST
     if not mf.is_file():
         raise DataError(f"{d} is not a cfabs abstraction (no {MANIFEST}); create one with `cfabs abstract`", str(d))
-    man = parse_manifest(mf)
+    manifest, man = parse_manifest(mf)
     paths = {f: confined(d, f, mf) for s in man.subsystems for f in s.files}
     if verify:
         if man.digests is None:
             raise DataError(f"version {man.cfabs_abstraction} manifest records no digests, so its data cannot be "
                             "verified; rebuild with `cfabs abstract` (or pass --no-verify)", str(mf))
+        check_manifest_digest(manifest, mf)
         for f, p in paths.items():
             verify_file(p, man.digests[f].model_dump())
-    manifest = json.loads(mf.read_text(encoding="utf-8"))
     backends: dict[str, object] = {}
     subs: dict[str, SubsystemMDP] = {}
     for s in man.subsystems:

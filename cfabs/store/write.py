@@ -18,7 +18,7 @@ from ..lift import AuxSubsystem, LiftedNetwork, lift
 from ..spec import Spec, load_spec
 from .atomic import check_writable, write_dir_atomic
 from .digest import file_digest
-from .manifest import MANIFEST_VERSION
+from .manifest import MANIFEST_VERSION, manifest_digest
 from .npyio import DIRECT_ALIGN, create_npy, npy_header, plan_arrays, probe_direct, pwrite_all
 from .sizing import (
     DEFAULT_CHUNK_BYTES,
@@ -230,6 +230,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
     def fill(tmp: Path) -> dict:
         manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io)
         manifest["seconds"] = time.perf_counter() - t0
+        manifest["manifest_digest"] = manifest_digest(manifest)
         with open(tmp / MANIFEST, "w") as f:
             json.dump(manifest, f, indent=1)
         return manifest
