@@ -44,6 +44,7 @@ class Job:
     files: tuple[dict, ...]
     cutoff: float
     formats: tuple[str, ...] = ()  # per group (storage_format); empty: ``format`` for all
+    digest: bool = True  # hash each dense chunk as it is written (store.digest)
 
 
 def sparse_pieces(P: np.ndarray, cutoff: float, *, scratch: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
@@ -156,11 +157,11 @@ def _compute(job: Job, task: Task, buf: dict) -> tuple[int, object]:
     if fmt == "dense":
         if direct:
             buf.pop("P", None)  # drop the view: the payload below only copies the unaligned ends
-            args = (files["P"], buf.pop("mm"), off % DIRECT_ALIGN, off, entries * 8)
+            args = (files["P"], buf.pop("mm"), off % DIRECT_ALIGN, off, entries * 8, job.digest)
             if buf.get("defer"):
                 return entries, _DeferredWrite(args)
             return entries, write_direct_hashed(*args)
-        seg = (off, entries * 8, hash_bytes(memoryview(np.ascontiguousarray(P)).cast("B")))
+        seg = (off, entries * 8, hash_bytes(memoryview(np.ascontiguousarray(P)).cast("B"))) if job.digest else None
         fd = os.open(files["P"], os.O_WRONLY)
         try:
             pwrite_all(fd, P, off)
@@ -212,10 +213,10 @@ def write_direct(path: str, mm: mmap.mmap, shift: int, off: int, n: int) -> tupl
     return None, ends
 
 
-def write_direct_hashed(path: str, mm: mmap.mmap, shift: int, off: int,
-                        n: int) -> tuple[str | None, list[tuple[int, bytes]], tuple[int, int, str]]:
+def write_direct_hashed(path: str, mm: mmap.mmap, shift: int, off: int, n: int,
+                        digest: bool = True) -> tuple[str | None, list[tuple[int, bytes]], tuple[int, int, str] | None]:
     """:func:`write_direct`, plus the digest segment ``(off, n, hexdigest)`` of the chunk's bytes (store.digest)."""
-    seg = (off, n, hash_bytes(memoryview(mm)[shift:shift + n]))
+    seg = (off, n, hash_bytes(memoryview(mm)[shift:shift + n])) if digest else None
     why, ends = write_direct(path, mm, shift, off, n)
     return why, ends, seg
 

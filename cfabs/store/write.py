@@ -178,7 +178,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
                       chunk_bytes: int = DEFAULT_CHUNK_BYTES, M: int | None = None,
                       progress: ProgressFn | None = None,
                       on_plan: Callable[[AbstractionPlan], None] | None = None,
-                      direct_io: bool | None = None) -> BuildResult:
+                      direct_io: bool | None = None, digest: bool = True) -> BuildResult:
     """Build every auxiliary subsystem's finite MDP (``algo:MC_app``) into the directory ``out``.
 
     The directory is built in a temporary sibling and renamed at the end: an
@@ -204,6 +204,9 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
         ``dense`` files: None (default) writes with ``O_DIRECT`` where the file system allows it
         and falls back to buffered writes otherwise; False always buffered; True refuses to fall
         back. The manifest records what was done (``io``, ``io_fallback``, per subsystem and overall).
+    digest : bool
+        Record the digest of every file (default). False (benchmarks only: ``bench/bench_verify.py``)
+        writes a version-1 manifest that :func:`load_abstraction` accepts only with ``verify=False``.
 
     Raises
     ------
@@ -228,9 +231,13 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
     check_plan(plan, max_entries=max_entries, out=out)
 
     def fill(tmp: Path) -> dict:
-        manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io)
+        manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io, digest)
         manifest["seconds"] = time.perf_counter() - t0
-        manifest["manifest_digest"] = manifest_digest(manifest)
+        if digest:
+            manifest["manifest_digest"] = manifest_digest(manifest)
+        else:
+            manifest["cfabs_abstraction"] = 1
+            del manifest["digests"]
         with open(tmp / MANIFEST, "w") as f:
             json.dump(manifest, f, indent=1)
         return manifest
@@ -246,7 +253,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
 
 
 def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progress: ProgressFn | None,
-                direct_io: bool | None = None) -> dict[str, Any]:
+                direct_io: bool | None = None, digest: bool = True) -> dict[str, Any]:
     """Compute every chunk of every group into directory ``d``; return the manifest."""
     lifted = plan.lifted
     files, names, writers, fmts = [], [], [], []
@@ -268,7 +275,7 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
     done = 0
     fmt = top
     job = Job(format=fmt, plans=tuple(g.plan for g in plan.groups), files=tuple(files), cutoff=cutoff,
-               formats=tuple(fmts))
+               formats=tuple(fmts), digest=digest)
 
     segments: dict[str, list[tuple[int, int, str]]] = {}  # dense file -> digest segments hashed by the workers
     end_fds: dict[int, int] = {}  # buffered descriptors for the unaligned ends of directly written chunks
@@ -280,7 +287,8 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
             w.add(payload)
         elif payload is not None:  # dense: (fallback reason or None, [(offset, bytes)], digest segment)
             why, ends, seg = payload
-            segments.setdefault(files[task.group]["P"], []).append(seg)
+            if seg is not None:
+                segments.setdefault(files[task.group]["P"], []).append(seg)
             if why and not files[task.group]["io_fallback"]:
                 files[task.group]["io"], files[task.group]["io_fallback"] = "buffered", why
             if ends and task.group not in end_fds:
@@ -303,7 +311,8 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
             w.close()
     truncations = [w.truncation if w is not None and fmt == "sparse" else 0.0 for w in writers]
     manifest = _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
-    manifest["digests"] = {n: file_digest(d / n, segments=segments.get(str(d / n), ())) for gn in names for n in gn}
+    if digest:
+        manifest["digests"] = {n: file_digest(d / n, segments=segments.get(str(d / n), ())) for gn in names for n in gn}
     return manifest
 
 
