@@ -384,3 +384,13 @@ def test_fuzz_mutated_mdp_directories(built, tmp_path, runner, data):
 def test_fuzz_mutated_mdp_directories_slow(built, tmp_path, runner, data):
     spec, src = built[data.draw(st.sampled_from(["lattice", "dense", "sparse", "prism"]))]
     _fuzz_case(spec, src, tmp_path, data, runner)
+
+
+@pytest.mark.parametrize("off,n", [(0, 3 * 2**25 + 12345), (4097, 2**25 + 5), (3 * 2**25 + 12345 - 2**25 - 3, 2**25 + 3)])
+def test_direct_read_hash_of_unaligned_ranges_equals_hashlib(tmp_path, off, n):
+    from cfabs.store import digest
+
+    data = np.random.default_rng(0).integers(0, 256, 3 * 2**25 + 12345, dtype=np.uint8).tobytes()
+    (tmp_path / "f").write_bytes(data)
+    got = digest._hash_range(tmp_path / "f", off, n, "sha256")
+    assert got == hashlib.sha256(data[off:off + n]).hexdigest()

@@ -9,6 +9,7 @@ segments on several threads (``hashlib`` and ``preadv`` release the GIL).
 from __future__ import annotations
 
 import hashlib
+import mmap
 import os
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -30,7 +31,50 @@ def hash_bytes(data: bytes | memoryview, algorithm: str = DIGEST_ALGORITHM) -> s
     return hashlib.new(algorithm, data).hexdigest()
 
 
+#: ranges at least this long are read with ``O_DIRECT`` where the file system allows it (no page-cache copy)
+DIRECT_MIN = 4 * BLOCK
+_ALIGN = 4096
+
+
+def _hash_range_direct(path: Path, offset: int, length: int, algorithm: str) -> str | None:
+    """Hash ``[offset, offset + length)`` reading page-aligned blocks with ``O_DIRECT``; None where unavailable."""
+    flag = getattr(os, "O_DIRECT", None)
+    if flag is None:
+        return None
+    try:
+        fd = os.open(path, os.O_RDONLY | flag)
+    except OSError:
+        return None
+    h = hashlib.new(algorithm)
+    mm = mmap.mmap(-1, BLOCK)
+    mv = memoryview(mm)
+    try:
+        end = offset + length
+        pos = offset // _ALIGN * _ALIGN
+        while pos < end:
+            try:
+                k = os.preadv(fd, [mv], pos)
+            except OSError:
+                return None
+            if k <= 0:
+                raise DataError(f"truncated (ends at byte {pos}, the digest covers {end})", str(path))
+            lo, hi = max(offset, pos) - pos, min(end, pos + k) - pos
+            h.update(mv[lo:hi])
+            pos += k
+            if k % _ALIGN and pos < end:  # a short read inside the range: the file ends early
+                raise DataError(f"truncated (ends at byte {pos}, the digest covers {end})", str(path))
+    finally:
+        mv.release()
+        mm.close()
+        os.close(fd)
+    return h.hexdigest()
+
+
 def _hash_range(path: Path, offset: int, length: int, algorithm: str) -> str:
+    if length >= DIRECT_MIN:
+        got = _hash_range_direct(path, offset, length, algorithm)
+        if got is not None:
+            return got
     h = hashlib.new(algorithm)
     buf = bytearray(min(BLOCK, max(1, length)))
     mv = memoryview(buf)
@@ -91,7 +135,7 @@ def verify_file(path: Path, record: dict[str, Any], threads: int | None = None) 
         pos = o + n
     if pos != size:
         raise DataError(f"digest segments cover {pos} of {size} bytes", str(path))
-    nthreads = threads or min(8, os.cpu_count() or 1)
+    nthreads = threads or 8  # more than the cores: O_DIRECT reads stay queued while other threads hash
     with ThreadPoolExecutor(max_workers=max(1, min(nthreads, len(segs)))) as pool:
         got = list(pool.map(lambda s: _hash_range(path, s[0], s[1], algorithm), segs))
     for (o, n, want), have in zip(segs, got):

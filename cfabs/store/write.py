@@ -237,7 +237,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
             manifest["manifest_digest"] = manifest_digest(manifest)
         else:
             manifest["cfabs_abstraction"] = 1
-            del manifest["digests"]
+            manifest.pop("digests", None)
         with open(tmp / MANIFEST, "w") as f:
             json.dump(manifest, f, indent=1)
         return manifest
