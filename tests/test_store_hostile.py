@@ -392,5 +392,6 @@ def test_direct_read_hash_of_unaligned_ranges_equals_hashlib(tmp_path, off, n):
 
     data = np.random.default_rng(0).integers(0, 256, 3 * 2**25 + 12345, dtype=np.uint8).tobytes()
     (tmp_path / "f").write_bytes(data)
-    got = digest._hash_range(tmp_path / "f", off, n, "sha256")
-    assert got == hashlib.sha256(data[off:off + n]).hexdigest()
+    for direct in (True, False):
+        got = digest._hash_range(tmp_path / "f", off, n, "sha256", direct)
+        assert got == hashlib.sha256(data[off:off + n]).hexdigest()

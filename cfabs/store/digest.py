@@ -70,8 +70,8 @@ def _hash_range_direct(path: Path, offset: int, length: int, algorithm: str) -> 
     return h.hexdigest()
 
 
-def _hash_range(path: Path, offset: int, length: int, algorithm: str) -> str:
-    if length >= DIRECT_MIN:
+def _hash_range(path: Path, offset: int, length: int, algorithm: str, direct: bool = True) -> str:
+    if direct and length >= DIRECT_MIN:
         got = _hash_range_direct(path, offset, length, algorithm)
         if got is not None:
             return got
@@ -110,8 +110,11 @@ def file_digest(path: Path, algorithm: str = DIGEST_ALGORITHM,
     return {"algorithm": algorithm, "size": size, "segments": out}
 
 
-def verify_file(path: Path, record: dict[str, Any], threads: int | None = None) -> None:
+def verify_file(path: Path, record: dict[str, Any], threads: int | None = None, direct: bool = False) -> None:
     """Check ``path`` against its digest record (size, then every segment's hash).
+
+    ``direct`` reads large ranges with ``O_DIRECT`` (for files written with it, which are not in the
+    page cache: faster than buffered reads there; a cached file is faster read buffered).
 
     Raises
     ------
@@ -137,7 +140,7 @@ def verify_file(path: Path, record: dict[str, Any], threads: int | None = None) 
         raise DataError(f"digest segments cover {pos} of {size} bytes", str(path))
     nthreads = threads or 8  # more than the cores: O_DIRECT reads stay queued while other threads hash
     with ThreadPoolExecutor(max_workers=max(1, min(nthreads, len(segs)))) as pool:
-        got = list(pool.map(lambda s: _hash_range(path, s[0], s[1], algorithm), segs))
+        got = list(pool.map(lambda s: _hash_range(path, s[0], s[1], algorithm, direct), segs))
     for (o, n, want), have in zip(segs, got):
         if have != want:
             raise DataError(f"{algorithm} mismatch in bytes [{o}, {o + n}) (the file was modified or "

@@ -299,8 +299,9 @@ def load_abstraction(path: str | Path, *, verify: bool = True) -> Abstraction:
             raise DataError(f"version {man.cfabs_abstraction} manifest records no digests, so its data cannot be "
                             "verified; rebuild with `cfabs abstract` (or pass --no-verify)", str(mf))
         check_manifest_digest(manifest, mf)
+        direct = {f for s in man.subsystems if s.io == "direct" for f in s.files}  # not in the page cache
         for f, p in paths.items():
-            verify_file(p, man.digests[f].model_dump())
+            verify_file(p, man.digests[f].model_dump(), direct=f in direct)
     backends: dict[str, object] = {}
     subs: dict[str, SubsystemMDP] = {}
     for s in man.subsystems:
