@@ -395,3 +395,31 @@ def test_direct_read_hash_of_unaligned_ranges_equals_hashlib(tmp_path, off, n):
     for direct in (True, False):
         got = digest._hash_range(tmp_path / "f", off, n, "sha256", direct)
         assert got == hashlib.sha256(data[off:off + n]).hexdigest()
+
+
+def test_synthesize_and_simulate_verify_and_no_verify(runner, built, tmp_path):
+    spec, src = built["dense"]
+    d = _copy(src, tmp_path / "m")
+    (target,) = _data_files(d)
+    with open(target, "r+b") as f:
+        f.seek(4096 + 8)
+        f.write(np.float64(0.5).tobytes())
+    args = ("synthesize", spec, "--mdps", d, "--safe", "[-0.9,0.9]", "--eps", "0.1", "--no-guarantee", "--json")
+    res = invoke(runner, *args, "--out", tmp_path / "p1")
+    assert res.exit_code == 2 and target.name in res.stderr and not (tmp_path / "p1").exists()
+    res = invoke(runner, *args, "--out", tmp_path / "p2", "--no-verify")
+    assert res.exit_code == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert "UNVERIFIED" in out["mdp_source"] and any("UNVERIFIED" in n for n in out["notes"])
+    # good policies, then a policy file changed by hand: simulate refuses it unless --no-verify
+    assert invoke(runner, *args[:3], src, *args[4:], "--out", tmp_path / "p3").exit_code == 0
+    npz = next((tmp_path / "p3").glob("*.npz"))
+    raw = bytearray(npz.read_bytes())
+    raw[-30] ^= 0x01
+    npz.write_bytes(bytes(raw))
+    sim = ("simulate", spec, "--policies", tmp_path / "p3", "--runs", "20", "--json")
+    res = invoke(runner, *sim)
+    assert res.exit_code == 2 and npz.name in res.stderr
+    res = invoke(runner, *sim, "--no-verify")
+    assert res.exit_code != 2 or npz.name in res.stderr  # unverified: read as is (a zip CRC may still refuse it)
+    assert "UNVERIFIED" in res.stderr
