@@ -75,7 +75,7 @@ def test_interrupt_code():
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP])
 def test_signal_during_abstract_leaves_nothing_and_exits_128_plus_n(tmp_path, sig):
     spec = tmp_path / "s.yaml"
-    spec.write_text(exit_spec(delta=0.0004, sigma=0.01))  # 5000 states: a few seconds of sparse output
+    spec.write_text(exit_spec(delta=0.0002, sigma=0.01))  # 10⁴ states: many seconds of sparse output
     out = tmp_path / "m"
     cmd = [sys.executable, "-c", "from cfabs.cli import main; main()", "abstract", str(spec), "--out", str(out),
            "--format", "sparse", "--cutoff", "1e-12", "--workers", "2"]
@@ -84,7 +84,8 @@ def test_signal_during_abstract_leaves_nothing_and_exits_128_plus_n(tmp_path, si
     while not list(tmp_path.glob(".m.tmp-*")) and proc.poll() is None and time.monotonic() < deadline:
         time.sleep(0.02)
     time.sleep(0.3)
-    if proc.poll() is not None:
+    if proc.poll() is not None or out.exists():
+        proc.wait(timeout=60)
         pytest.skip(f"the job ended (exit {proc.returncode}) before the signal could be sent")
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)

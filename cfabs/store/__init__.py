@@ -3,8 +3,9 @@
 Planning and sizing (:mod:`.sizing`), the identity of subsystems (:mod:`.identity`),
 raw ``.npy`` I/O (:mod:`.npyio`), chunked workers (:mod:`.workers`), the atomic
 writer (:mod:`.write`, :mod:`.atomic`) and the readers with the one check that
-an abstraction fits a spec (:mod:`.read`). The formats are described in
-``docs/store.md``.
+an abstraction fits a spec (:mod:`.read`, :mod:`.fit`); the manifest schema
+(:mod:`.manifest`) and the file digests verified before any data are used
+(:mod:`.digest`). The formats are described in ``docs/store.md``.
 """
 
 from .atomic import write_dir_atomic

@@ -312,6 +312,7 @@ def run_tasks(job: Job, tasks: list[Task], workers: int, on_result: Callable[[Ta
     procs = [ctx.Process(target=_worker_main, args=(job, tq, rq), daemon=True) for _ in range(min(workers, len(tasks)))]
     for p in procs:
         p.start()
+    finished = False
     try:
         # sparse/prism results wait in the parent (2 per worker, see plan_abstraction); dense and lattice
         # results are small, so more tasks in flight keep the workers' writer threads busy
@@ -348,11 +349,15 @@ def run_tasks(job: Job, tasks: list[Task], workers: int, on_result: Callable[[Ta
             tq.put(None)
         for p in procs:
             p.join(timeout=10)
+        finished = True
     finally:
         for p in procs:
             if p.is_alive():
                 p.terminate()
         for p in procs:
             p.join(timeout=5)
+        if not finished:  # aborted (error, Ctrl-C, a signal): never wait at exit for queue threads of dead workers
+            tq.cancel_join_thread()
+            rq.cancel_join_thread()
         tq.close()
         rq.close()
