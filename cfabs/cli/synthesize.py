@@ -12,6 +12,7 @@ from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
 from ..plot import plot_policies
 from ..spec import load_spec
+from ..store.atomic import check_writable
 from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
@@ -39,6 +40,8 @@ def run(
     max_memory: Annotated[str | None, typer.Option("--max-memory", help="Hold an MDP in memory when its dense array fits "
                                                                         "this (default 512M); otherwise stream it from disk.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
+    no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking the MDP files against their recorded "
+                                                               "digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
     """Safety controllers per subsystem by max-min dynamic programming on its MDP (convention 9).
 
@@ -58,12 +61,14 @@ def run(
                                  param_hint="--mdps")
     if out.exists() and not force:
         raise SynthesisError(f"{out} exists; pass --force to replace it")
+    check_writable(out)
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
     s = load_spec(spec)
     t0 = time.perf_counter()
     with StderrProgress("synthesize: DP steps") as bar:
         result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=lambda done, total: bar.update(done, total))
+                            guarantee=not no_guarantee, cache_bytes=cache, progress=lambda done, total: bar.update(done, total),
+                            verify=not no_verify)
     result.write(out, force=force)
     plots = plot_policies(result, plot) if plot is not None else []
     seconds = time.perf_counter() - t0

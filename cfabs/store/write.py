@@ -16,7 +16,9 @@ import numpy as np
 from ..errors import AbstractionError
 from ..lift import AuxSubsystem, LiftedNetwork, lift
 from ..spec import Spec, load_spec
-from .atomic import write_dir_atomic
+from .atomic import check_writable, write_dir_atomic
+from .digest import file_digest
+from .manifest import MANIFEST_VERSION, manifest_digest
 from .npyio import DIRECT_ALIGN, create_npy, npy_header, plan_arrays, probe_direct, pwrite_all
 from .sizing import (
     DEFAULT_CHUNK_BYTES,
@@ -31,7 +33,7 @@ from .sizing import (
     plan_abstraction,
     storage_format,
 )
-from .workers import Job, Task, run_tasks
+from .workers import NO_SPACE, Job, Task, no_space_error, run_tasks
 
 
 def init_cells(lifted: LiftedNetwork, members: list[AuxSubsystem]) -> list[int]:
@@ -176,7 +178,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
                       chunk_bytes: int = DEFAULT_CHUNK_BYTES, M: int | None = None,
                       progress: ProgressFn | None = None,
                       on_plan: Callable[[AbstractionPlan], None] | None = None,
-                      direct_io: bool | None = None) -> BuildResult:
+                      direct_io: bool | None = None, digest: bool = True) -> BuildResult:
     """Build every auxiliary subsystem's finite MDP (``algo:MC_app``) into the directory ``out``.
 
     The directory is built in a temporary sibling and renamed at the end: an
@@ -202,6 +204,9 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
         ``dense`` files: None (default) writes with ``O_DIRECT`` where the file system allows it
         and falls back to buffered writes otherwise; False always buffered; True refuses to fall
         back. The manifest records what was done (``io``, ``io_fallback``, per subsystem and overall).
+    digest : bool
+        Record the digest of every file (default). False (benchmarks only: ``bench/bench_verify.py``)
+        writes a version-1 manifest that :func:`load_abstraction` accepts only with ``verify=False``.
 
     Raises
     ------
@@ -226,18 +231,29 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
     check_plan(plan, max_entries=max_entries, out=out)
 
     def fill(tmp: Path) -> dict:
-        manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io)
+        manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io, digest)
         manifest["seconds"] = time.perf_counter() - t0
+        if digest:
+            manifest["manifest_digest"] = manifest_digest(manifest)
+        else:
+            manifest["cfabs_abstraction"] = 1
+            manifest.pop("digests", None)
         with open(tmp / MANIFEST, "w") as f:
             json.dump(manifest, f, indent=1)
         return manifest
 
-    manifest = write_dir_atomic(out, fill, force=force, error=AbstractionError)
+    check_writable(out)
+    try:
+        manifest = write_dir_atomic(out, fill, force=force, error=AbstractionError)
+    except OSError as exc:
+        if exc.errno in NO_SPACE:
+            raise no_space_error(exc) from None
+        raise
     return BuildResult(out=out, plan=plan, manifest=manifest, seconds=time.perf_counter() - t0)
 
 
 def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progress: ProgressFn | None,
-                direct_io: bool | None = None) -> dict[str, Any]:
+                direct_io: bool | None = None, digest: bool = True) -> dict[str, Any]:
     """Compute every chunk of every group into directory ``d``; return the manifest."""
     lifted = plan.lifted
     files, names, writers, fmts = [], [], [], []
@@ -259,8 +275,9 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
     done = 0
     fmt = top
     job = Job(format=fmt, plans=tuple(g.plan for g in plan.groups), files=tuple(files), cutoff=cutoff,
-               formats=tuple(fmts))
+               formats=tuple(fmts), digest=digest)
 
+    segments: dict[str, list[tuple[int, int, str]]] = {}  # dense file -> digest segments hashed by the workers
     end_fds: dict[int, int] = {}  # buffered descriptors for the unaligned ends of directly written chunks
 
     def on_result(task: Task, entries: int, payload) -> None:
@@ -268,8 +285,10 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
         w = writers[task.group]
         if w is not None:
             w.add(payload)
-        elif payload is not None:  # dense, direct I/O: (fallback reason or None, [(offset, bytes)])
-            why, ends = payload
+        elif payload is not None:  # dense: (fallback reason or None, [(offset, bytes)], digest segment)
+            why, ends, seg = payload
+            if seg is not None:
+                segments.setdefault(files[task.group]["P"], []).append(seg)
             if why and not files[task.group]["io_fallback"]:
                 files[task.group]["io"], files[task.group]["io_fallback"] = "buffered", why
             if ends and task.group not in end_fds:
@@ -291,7 +310,10 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
         if w is not None:
             w.close()
     truncations = [w.truncation if w is not None and fmt == "sparse" else 0.0 for w in writers]
-    return _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
+    manifest = _manifest(d, plan, names, files, fmts, truncations, cutoff if fmt == "sparse" else 0.0)
+    if digest:
+        manifest["digests"] = {n: file_digest(d / n, segments=segments.get(str(d / n), ())) for gn in names for n in gn}
+    return manifest
 
 
 def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: list[dict[str, Any]], fmts: list[str],
@@ -325,7 +347,7 @@ def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: lis
                 "io": files[gi].get("io", "buffered"), "io_fallback": files[gi].get("io_fallback"),
             })
     spec = lifted.spec
-    return {"cfabs_abstraction": 1, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
+    return {"cfabs_abstraction": MANIFEST_VERSION, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
                                              "sha256": spec.text_hash},
             "M": lifted.M, "format": plan.format, "entries": plan.entries,
             "entries_all_subsystems": sum(len(g.members) * g.est.entries for g in plan.groups),
