@@ -17,7 +17,7 @@ def _loaded_after(statement: str) -> list[str]:
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-@pytest.mark.parametrize("statement", ["import cfabs", "import cfabs.cli.check", "import cfabs.cli"])
+@pytest.mark.parametrize("statement", ["import cfabs", "import cfabs.cli.check", "import cfabs.cli", "import cfabs.cli.main"])
 def test_light_imports_pull_no_heavy_module(statement):
     assert _loaded_after(statement) == []
 

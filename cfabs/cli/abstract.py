@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
@@ -12,21 +12,14 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressC
 from ..errors import AbstractionError
 from ..lift import lift
 from ..spec import load_spec
-from ..store import (
-    DEFAULT_CHUNK_BYTES,
-    DEFAULT_FORMAT,
-    DEFAULT_MAX_ENTRIES,
-    FORMATS,
-    AbstractionPlan,
-    check_plan,
-    fmt_bytes,
-    plan_abstraction,
-    write_abstraction,
-)
 from ..store.atomic import check_writable
+from ..store.formats import DEFAULT_CHUNK_BYTES, DEFAULT_FORMAT, DEFAULT_MAX_ENTRIES, FORMATS, fmt_bytes
 from .outcome import Outcome
 from .parse import check_count, check_number, parse_size
 from .render import fit_table, print_json, stdout_console
+
+if TYPE_CHECKING:
+    from ..store.sizing import AbstractionPlan
 
 
 def run(
@@ -49,6 +42,9 @@ def run(
     Exit 0 on success, 1 when the run is refused (memory, size, existing
     output) or fails, 2 for an invalid spec, 130 when interrupted.
     """
+    from ..store.sizing import check_plan, plan_abstraction
+    from ..store.write import write_abstraction
+
     if format not in FORMATS:
         raise typer.BadParameter(f"expected one of {', '.join(FORMATS)}, found {format!r}", param_hint="--format")
     check_count(workers, "--workers")

@@ -4,20 +4,20 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 from rich.table import Table
 
-from ..bound import BoundReport, bound, sweep
 from ..check import check
 from ..errors import SpecError, UsageError
-from ..plot import plot_sweep
 from ..spec import load_spec
-from ..store import load_abstraction
 from .outcome import Outcome
 from .parse import MAX_SWEEP_POINTS, check_number, parse_sweep, warn_unverified
 from .render import StderrProgress, fit_table, fmt_count, fmt_num, print_json, stdout_console
+
+if TYPE_CHECKING:
+    from ..bound import BoundReport
 
 
 def run(
@@ -37,6 +37,10 @@ def run(
     Runs the checks of `cfabs check` first and exits 1 without a guarantee
     when a condition fails or a certificate is missing.
     """
+    from ..bound import bound, sweep
+    from ..plot import plot_sweep
+    from ..store import load_abstraction
+
     if quantization not in ("radius", "diameter"):
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
     if plot is not None and not sweeps:

@@ -3,17 +3,18 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
-from ..diagnose import infeasible_advice
 from ..errors import CertificateError
 from ..spec import load_spec, write_spec_atomic
 from .outcome import Outcome
 from .render import StderrProgress, fmt_num, print_json, stdout_console, styled
+
+if TYPE_CHECKING:
+    from ..certify import CertifyResult
 
 
 def run(
@@ -28,6 +29,9 @@ def run(
     Exit 0 when certified (solver optimal and the independent check passes),
     1 when infeasible or inconclusive; nothing is written then.
     """
+    from ..certify import apply_certificates, certify
+    from ..diagnose import infeasible_advice
+
     s = load_spec(spec)
     console = stdout_console()
     diagnosis: list[str] = []

@@ -3,18 +3,17 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from ..plot import plot_simulation
-from ..simulate import SimulationReport, simulate
 from ..spec import load_spec
-from ..store import load_abstraction
-from ..store.policies import load_policies
 from .outcome import Outcome
 from .parse import check_number, warn_unverified
 from .render import fit_table, fmt_num, print_json, stdout_console
+
+if TYPE_CHECKING:
+    from ..simulate import SimulationReport
 
 
 def run(
@@ -40,6 +39,11 @@ def run(
     non-vacuous bound; 1 when VIOLATED, when the certificates fail or when
     the bound is vacuous; 2 on invalid usage.
     """
+    from ..plot import plot_simulation
+    from ..simulate import simulate
+    from ..store import load_abstraction
+    from ..store.policies import load_policies
+
     if policies is not None and input_ is not None:
         raise typer.BadParameter("give either --policies or --input, not both", param_hint="--input")
     if policies is not None and not policies.is_dir():

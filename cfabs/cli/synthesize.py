@@ -4,19 +4,20 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
 from ..dp import DEFAULT_CACHE_BYTES
 from ..errors import SynthesisError
-from ..plot import plot_policies
 from ..spec import load_spec
 from ..store.atomic import check_writable
-from ..synthesize import ADVERSARIES, SynthesisResult, synthesize
 from .outcome import Outcome
 from .parse import parse_size
 from .render import StderrProgress, fit_table, fmt_box, fmt_num, print_json, stdout_console
+
+if TYPE_CHECKING:
+    from ..synthesize import SynthesisResult
 
 
 def run(
@@ -52,6 +53,9 @@ def run(
     Exit 0 on success, 1 when the run fails (or --require-guarantee finds none),
     2 on invalid usage (bad --safe, MDPs of another spec), 130 when interrupted.
     """
+    from ..plot import plot_policies
+    from ..synthesize import ADVERSARIES, synthesize
+
     if not safe:
         raise typer.BadParameter("give the safe set, e.g. --safe \"[-2,1.5]\"", param_hint="--safe")
     if adversary not in ADVERSARIES:

@@ -5,13 +5,16 @@ raw ``.npy`` I/O (:mod:`.npyio`), chunked workers (:mod:`.workers`), the atomic
 writer (:mod:`.write`, :mod:`.atomic`) and the readers with the one check that
 an abstraction fits a spec (:mod:`.read`, :mod:`.fit`); the manifest schema
 (:mod:`.manifest`) and the file digests verified before any data are used
-(:mod:`.digest`). The formats are described in ``docs/store.md``.
+(:mod:`.digest`). Names are imported on first use (``formats`` needs no numpy);
+the formats are described in ``docs/store.md``.
 """
 
-from .atomic import write_dir_atomic
-from .identity import sharing_error, subsystem_key
-from .read import Abstraction, SubsystemMDP, build_abstraction, load_abstraction, sink_reachability
-from .sizing import (
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from .formats import (
     BASE_RSS,
     DEFAULT_CHUNK_BYTES,
     DEFAULT_FORMAT,
@@ -19,17 +22,29 @@ from .sizing import (
     FORMATS,
     MANIFEST,
     PRISM_MAX_ENTRIES,
-    AbstractionPlan,
-    SizeEstimate,
-    check_plan,
-    default_max_memory,
-    estimate,
     fmt_bytes,
-    machine_memory,
-    plan_abstraction,
-    storage_format,
 )
-from .write import BuildResult, write_abstraction
+
+#: names imported on first use, and their modules (the store's numeric half imports scipy)
+_LAZY = {
+    "write_dir_atomic": ".atomic",
+    "sharing_error": ".identity", "subsystem_key": ".identity",
+    "Abstraction": ".read", "SubsystemMDP": ".read", "build_abstraction": ".read", "load_abstraction": ".read",
+    "sink_reachability": ".read",
+    "AbstractionPlan": ".sizing", "SizeEstimate": ".sizing", "check_plan": ".sizing", "default_max_memory": ".sizing",
+    "estimate": ".sizing", "machine_memory": ".sizing", "plan_abstraction": ".sizing", "storage_format": ".sizing",
+    "BuildResult": ".write", "write_abstraction": ".write",
+}
+
+
+def __getattr__(name: str) -> Any:
+    """Import a lazily exported name (``_LAZY``) on first use."""
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name], __name__), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
 
 __all__ = [
     "BASE_RSS",

@@ -11,9 +11,9 @@ from ..dp import MDP
 from ..errors import DataError
 from ..lift import AuxSubsystem
 from ..spec import Spec
+from .formats import MANIFEST
 from .identity import subsystem_key
 from .read import load_abstraction
-from .sizing import MANIFEST
 
 
 @dataclass(frozen=True)

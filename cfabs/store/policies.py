@@ -17,6 +17,7 @@ from ..errors import DataError, SynthesisError
 from ..spec import Spec
 from .atomic import write_dir_atomic
 from .digest import file_digest, verify_file
+from .formats import MANIFEST
 from .manifest import (
     MAX_MANIFEST_BYTES,
     Digest,
@@ -26,7 +27,6 @@ from .manifest import (
     confined,
     manifest_digest,
 )
-from .sizing import MANIFEST
 
 POLICY_MANIFEST = "manifest.json"
 

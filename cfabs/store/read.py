@@ -14,9 +14,10 @@ from ..grid import BoxGrid, InternalGrid
 from ..lift import AuxSubsystem
 from ..mdp import KernelPlan, make_plan, single_transition
 from .digest import verify_file
+from .formats import DEFAULT_FORMAT, MANIFEST
 from .manifest import check_manifest_digest, confined, parse_manifest
 from .npyio import NpyFile, plan_from_arrays
-from .sizing import DEFAULT_FORMAT, MANIFEST, check_format, storage_format
+from .sizing import check_format, storage_format
 from .workers import sparse_pieces
 
 

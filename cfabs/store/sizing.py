@@ -8,26 +8,22 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
 
 from ..errors import AbstractionError, UsageError
 from ..lift import AuxSubsystem, LiftedNetwork
 from ..mdp import CorrelatedPlan, KernelPlan, make_plan
+from .formats import (
+    BASE_RSS,
+    DEFAULT_CHUNK_BYTES,
+    DEFAULT_FORMAT,
+    DEFAULT_MAX_ENTRIES,
+    FORMATS,
+    PRISM_MAX_ENTRIES,
+    fmt_bytes,
+)
 from .identity import exact_key, sharing_error, subsystem_key
 from .npyio import DIRECT_ALIGN
 
-Format = Literal["lattice", "dense", "sparse", "prism"]
-FORMATS: tuple[str, ...] = ("lattice", "dense", "sparse", "prism")
-DEFAULT_FORMAT: Format = "lattice"
-#: largest MDP (entries) written as PRISM text (~30 bytes a transition)
-PRISM_MAX_ENTRIES = 10**7
-#: largest total number of probabilities a run accepts by default (after sharing identical subsystems)
-DEFAULT_MAX_ENTRIES = 10**11
-#: target size of one chunk's dense buffer
-DEFAULT_CHUNK_BYTES = 32 * 2**20
-#: resident memory of one Python process with numpy and scipy loaded (measured, rounded up)
-BASE_RSS = 160 * 2**20
-MANIFEST = "manifest.json"
 ProgressFn = Callable[[int, int], None]
 
 
@@ -42,11 +38,6 @@ def default_max_memory() -> int:
     return machine_memory() // 2
 
 
-def fmt_bytes(n: float) -> str:
-    for unit, k in (("TiB", 2**40), ("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
-        if n >= k:
-            return f"{n / k:.3g} {unit}"
-    return f"{int(n)} B"
 
 
 

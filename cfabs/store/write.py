@@ -18,21 +18,10 @@ from ..lift import AuxSubsystem, LiftedNetwork, lift
 from ..spec import Spec, load_spec
 from .atomic import check_writable, write_dir_atomic
 from .digest import file_digest
+from .formats import DEFAULT_CHUNK_BYTES, DEFAULT_FORMAT, DEFAULT_MAX_ENTRIES, MANIFEST
 from .manifest import MANIFEST_VERSION, manifest_digest
 from .npyio import DIRECT_ALIGN, create_npy, npy_header, plan_arrays, probe_direct, pwrite_all
-from .sizing import (
-    DEFAULT_CHUNK_BYTES,
-    DEFAULT_FORMAT,
-    DEFAULT_MAX_ENTRIES,
-    MANIFEST,
-    AbstractionPlan,
-    ProgressFn,
-    SubsystemGroup,
-    check_format,
-    check_plan,
-    plan_abstraction,
-    storage_format,
-)
+from .sizing import AbstractionPlan, ProgressFn, SubsystemGroup, check_format, check_plan, plan_abstraction, storage_format
 from .workers import NO_SPACE, Job, Task, no_space_error, run_tasks
 
 
