@@ -372,7 +372,7 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     V0, cells = initial_value(rep, spec.initial_state)
     alpha_eps = const.alpha * eps ** 2
     raw, branch = theorem_bound(V0, alpha_eps, const.psi, const.kappa, T)
-    notes = []
+    notes = [single_system_statement(rep, eps, T)] if is_single_system(rep) else []
     ex = exit_mass(rep, cells, T, mdps, on_the_fly_limit, progress)
     if ex is None:
         biggest = max(s.aux.mdp_entries() for s in rep.subsystems)
@@ -384,6 +384,21 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     if report_.vacuous:
         notes.append(_why_vacuous(report_, rep))
     return report_
+
+
+def is_single_system(rep: CheckReport) -> bool:
+    """One subsystem without internal inputs: the network theorem reduces to the local LMI (derivations §13)."""
+    return rep.lifted.N == 1 and rep.lifted.subsystems[0].p == 0
+
+
+def single_system_statement(rep: CheckReport, eps: float, T: int) -> str:
+    """What the bound guarantees for one system alone (``Thm_1a`` with N = 1, p = 0; derivations §13)."""
+    a = rep.lifted.subsystems[0]
+    M = rep.lifted.M
+    return (f"single system ({a.name}, no internal inputs): V(x, x̂) = (x − x̂)ᵀM̃(x − x̂) is a simulation function by the "
+            "local LMI alone (Eq_888a/Eq_88a with the w-blocks absent; Con_1a has no X11-terms and holds with "
+            "X22 ⪯ 0; no internal grid, so β = 0 and neither μ̄ nor Con111 enters): "
+            f"P(sup_{{j ≤ {T}}} ‖x(jM) − x̂(jM)‖ ≥ {eps:g} | x(0) = a, x̂(0) = Π(a)) ≤ the bound (M = {M})")
 
 
 def _why_vacuous(b: BoundReport, rep: CheckReport) -> str:

@@ -39,7 +39,7 @@ def round_sig(x: float, digits: int, direction: int = 0) -> float:
 def round_certificate(c: Certificate, digits: int) -> Certificate:
     """Every entry of ``c`` to ``digits`` significant digits (κ̂ rounded up, below 1)."""
     def r(X: np.ndarray | None) -> np.ndarray | None:
-        return None if X is None else np.vectorize(lambda v: round_sig(float(v), digits))(np.asarray(X, dtype=float))
+        return None if X is None else np.vectorize(lambda v: round_sig(float(v), digits), otypes=[float])(np.asarray(X, dtype=float))
 
     kh = round_sig(c.kappa_hat, digits, +1)
     if not kh < 1.0:

@@ -141,7 +141,7 @@ class Controller:
         return nu
 
     def _f(self, a: AuxSubsystem, xi: np.ndarray, nu: np.ndarray, w: np.ndarray) -> np.ndarray:
-        y = a.A @ xi + a.D @ w
+        y = a.A @ xi + a.D @ w + a.constant
         if a.m:
             y = y + a.B @ nu
         if a.nonlinear is not None:

@@ -105,7 +105,7 @@ def _block(rows: list[list[RMatrix]]) -> RMatrix:
     for brow in rows:
         h = len(brow[0])
         for i in range(h):
-            out.append([v for blk in brow for v in blk[i]])
+            out.append([v for blk in brow if blk for v in blk[i]])  # a block with no rows has no columns here (p = 0)
     return out
 
 

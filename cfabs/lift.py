@@ -3,7 +3,7 @@
 With Φ = Ā + D̄ G (block-diagonal Ā, D̄ of the subsystems) and Assumption
 ``Asm: 1`` (external inputs only at k + M - 1),
 
-    x(k+M) = Φ^M x(k) + B̄ ν(k+M-1) + Σ_{n<M} Φ^n R̄ ς(k+M-1-n).
+    x(k+M) = Φ^M x(k) + B̄ ν(k+M-1) + Σ_{n<M} Φ^n (c̄ + R̄ ς(k+M-1-n)).
 
 convention 2: M = 1 keeps the original (A_i, B_i, D_i) and G.
 M > 1 uses the absorbed form: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M with its
@@ -30,12 +30,13 @@ from .grid import (
     input_points_from_width,
     internal_grid_from_width,
 )
+from .nonlinear import evaluate_input_map
 from .spec import Certificate, InputPoints, Nonlinear, Spec, interval_image, state_box
 
 
 @dataclass(frozen=True)
 class AuxSubsystem:
-    """Auxiliary subsystem i: ``x(k+M) = Ã x + [E φ(F x)] + B ν + D̃ w + ς̃``, ς̃ ~ N(0, Σ_i).
+    """Auxiliary subsystem i: ``x(k+M) = Ã x + [E φ(F x)] + B ν + D̃ w + c̃ + ς̃``, ς̃ ~ N(0, Σ_i).
 
     Attributes
     ----------
@@ -47,7 +48,11 @@ class AuxSubsystem:
         W̃_i, shape (p', 2).
     state_grid, internal_grid : BoxGrid, InternalGrid
     inputs : ndarray
-        Representative external inputs, shape (n_u, m); (1, 0) without inputs.
+        Representative external inputs, shape (n_u, m); (1, 0) without inputs. With an
+        input map h these are the images h(u) of the input grid points (``input_points``),
+        so that ``B ν`` is ``B h(u)``.
+    c : ndarray, optional
+        c̃_i = (Σ_{n<M} Φ^n c̄)_i (docs/derivations.md §12); None means zero.
     """
 
     name: str
@@ -64,18 +69,26 @@ class AuxSubsystem:
     internal_grid: InternalGrid
     inputs: np.ndarray
     certificate: Certificate | None
+    c: np.ndarray | None = None  # c̃_i = (Σ_{n<M} Φ^n c̄)_i; None: zero
+    input_points: np.ndarray | None = None  # with input_map: the input grid points u whose images h(u) are `inputs`
+    input_map: tuple[str, ...] | None = None
+
+    @property
+    def constant(self) -> np.ndarray:
+        """c̃_i, the constant of the auxiliary subsystem (zero when the spec has none)."""
+        return np.zeros(self.n) if self.c is None else self.c
 
     @property
     def n(self) -> int:
-        return self.A.shape[0]
+        return int(self.A.shape[0])
 
     @property
     def m(self) -> int:
-        return self.B.shape[1]
+        return int(self.B.shape[1])
 
     @property
     def p(self) -> int:
-        return self.D.shape[1]
+        return int(self.D.shape[1])
 
     @property
     def K(self) -> np.ndarray:
@@ -101,6 +114,7 @@ class AuxSubsystem:
             "A_aux": self.A.tolist(),
             "B_aux": self.B.tolist(),
             "D_aux": self.D.tolist(),
+            "c_aux": self.constant.tolist(),
             "noise_cov": self.noise_cov.tolist(),
             "internal_set": self.internal_set.tolist(),
             "nonlinear": self.nonlinear is not None,
@@ -131,6 +145,12 @@ class LiftedNetwork:
     Rbar: np.ndarray
     state_offsets: np.ndarray
     internal_offsets: np.ndarray
+    cbar: np.ndarray | None = None  # c̄ = (c_1; ...; c_N), the one-step constant; None: zero
+
+    @property
+    def constant(self) -> np.ndarray:
+        """c̄, the one-step constant of the network (zero when the spec has none)."""
+        return np.zeros(self.Phi.shape[0]) if self.cbar is None else self.cbar
 
     @property
     def N(self) -> int:
@@ -194,31 +214,24 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
     ns = [s.n for s in subs]
     xo = np.concatenate([[0], np.cumsum(ns)]).astype(int)
     Abar = _blockdiag([s.A for s in subs], ns)
-    Dbar = _blockdiag([s.D for s in subs], ns)
+    Dbar = _blockdiag([s.D_matrix for s in subs], ns)
     Bbar = _blockdiag([s.B if s.B is not None else np.zeros((s.n, 0)) for s in subs], ns)
     Rbar = _blockdiag([s.R for s in subs], ns)
     Phi = Abar + Dbar @ spec.G
+    cbar = np.concatenate([s.constant for s in subs]) if subs else np.zeros(0)
     if M == 1:
         G_aux = spec.G
         A_aux = [s.A for s in subs]
-        D_aux = [s.D for s in subs]
+        D_aux = [s.D_matrix for s in subs]
         ps = [s.p for s in subs]
     else:
-        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported below
-            PhiM = np.linalg.matrix_power(Phi, M)
-        G_aux = PhiM.copy()
-        A_aux = []
-        for i in range(len(subs)):
-            blk = (slice(xo[i], xo[i + 1]), slice(xo[i], xo[i + 1]))
-            A_aux.append(PhiM[blk].copy())
-            G_aux[blk] = 0.0
-        D_aux = [np.eye(n) for n in ns]
-        ps = ns
+        A_aux, D_aux, G_aux, ps = _absorbed(Phi, subs, xo, M)
     wo = np.concatenate([[0], np.cumsum(ps)]).astype(int)
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported just below
         covs = _noise_covariances(Phi, Rbar, xo, M)
+        c_lift = _lifted_constant(Phi, cbar, M)
     if not (np.all(np.isfinite(G_aux)) and all(np.all(np.isfinite(A)) for A in A_aux)
-            and all(np.all(np.isfinite(c)) for c in covs)):
+            and all(np.all(np.isfinite(c)) for c in covs) and np.all(np.isfinite(c_lift))):
         raise LiftingError([spec.issue(("M",), f"the {M}-step lifting overflows: (Ā + D̄G)^{M} or the aggregated noise "
                                                "has entries beyond the floating-point range; rescale the model "
                                                "(units of the states) or use a smaller M")], _src(spec))
@@ -233,23 +246,78 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
         if isinstance(igrid, SpecIssue):
             issues.append(igrid)
             continue
-        if s.B is None:
-            inputs = np.zeros((1, 0))
-        elif isinstance(s.grid.input, InputPoints):
-            inputs = s.grid.input.points
-        elif s.sets.input is not None and isinstance(s.grid.input, np.ndarray):
-            inputs = input_points_from_width(s.sets.input, s.grid.input)
-        else:
-            raise InternalError(f"{s.name}: an input matrix B without an input set or grid passed validation")
+        points, inputs = _inputs(spec, i)
+        if isinstance(inputs, SpecIssue):
+            issues.append(inputs)
+            continue
+        ci = c_lift[xo[i]:xo[i + 1]]
         aux.append(AuxSubsystem(
             name=s.name, index=i, A=A_aux[i], B=s.B if s.B is not None else np.zeros((s.n, 0)), D=D_aux[i],
             noise_cov=covs[i], nonlinear=s.nonlinear, state_set=s.sets.state, input_set=s.sets.input,
             internal_set=W, state_grid=state_grids[i], internal_grid=igrid, inputs=inputs, certificate=s.certificate,
+            c=ci.copy() if np.any(ci) else None, input_points=points if s.input_map is not None else None,
+            input_map=s.input_map,
         ))
     if issues:
         raise SpecError(issues, _src(spec))
     return LiftedNetwork(spec=spec, M=M, subsystems=aux, G_aux=G_aux, Phi=Phi, Bbar=Bbar, Rbar=Rbar,
-                         state_offsets=xo, internal_offsets=wo)
+                         state_offsets=xo, internal_offsets=wo, cbar=cbar if np.any(cbar) else None)
+
+
+def _inputs(spec: Spec, i: int) -> tuple[np.ndarray, np.ndarray | SpecIssue]:
+    """(input grid points u, representative inputs): the points themselves, or their images h(u) with input_map."""
+    s = spec.subsystems[i]
+    if s.B is None:
+        return np.zeros((1, 0)), np.zeros((1, 0))
+    if isinstance(s.grid.input, InputPoints):
+        points = s.grid.input.points
+    elif s.sets.input is not None and isinstance(s.grid.input, np.ndarray):
+        points = input_points_from_width(s.sets.input, s.grid.input)
+    else:
+        raise InternalError(f"{s.name}: an input matrix B without an input set or grid passed validation")
+    if s.input_map is None:
+        return points, points
+    images = evaluate_input_map(s.input_map, points)
+    if not np.all(np.isfinite(images)):
+        k = int(np.argmax(~np.all(np.isfinite(images), axis=1)))
+        return points, spec.issue(spec.path_of(i, "input_map"), f"{s.name}: h(u) is not finite at the input grid point "
+                                                                f"u = {points[k].tolist()}; keep the input box inside h's domain")
+    return points, images
+
+
+def _absorbed(Phi: np.ndarray, subs: list[Any], xo: np.ndarray, M: int) -> tuple[list[np.ndarray], list[np.ndarray], np.ndarray, list[int]]:
+    """Convention 2 for M > 1: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M without diagonal blocks.
+
+    A subsystem without internal inputs (p_i = 0) has Φ's i-th block row [0 .. A_i .. 0], so its rows
+    of Φ^M are A_i^M e_i: its G_a rows vanish and it keeps p' = 0 (D̃_i is n x 0).
+    """
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by the caller
+        PhiM = np.linalg.matrix_power(Phi, M)
+    A_aux, D_aux, rows, ps = [], [], [], []
+    for i, s in enumerate(subs):
+        xs = slice(xo[i], xo[i + 1])
+        A_aux.append(PhiM[xs, xs].copy())
+        if s.p == 0:
+            D_aux.append(np.zeros((s.n, 0)))
+            ps.append(0)
+            continue
+        blk = PhiM[xs].copy()
+        blk[:, xs] = 0.0
+        rows.append(blk)
+        D_aux.append(np.eye(s.n))
+        ps.append(s.n)
+    G_aux = np.concatenate(rows, axis=0) if rows else np.zeros((0, Phi.shape[0]))
+    return A_aux, D_aux, G_aux, ps
+
+
+def _lifted_constant(Phi: np.ndarray, cbar: np.ndarray, M: int) -> np.ndarray:
+    """Σ_{n<M} Φ^n c̄: the constant collected over one M-step (docs/derivations.md §12)."""
+    out = np.zeros_like(cbar)
+    T = cbar.copy()
+    for _ in range(M):
+        out += T
+        T = Phi @ T
+    return out
 
 
 def _noise_covariances(Phi: np.ndarray, Rbar: np.ndarray, xo: np.ndarray, M: int) -> list[np.ndarray]:

@@ -235,9 +235,15 @@ class AxisPlan:
 
 
 def mean_terms(aux: AuxSubsystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``)."""
+    """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``).
+
+    The constant c̃ is part of the x̂ term: a common shift of every value keeps its
+    lattice (differences unchanged), so lattices stay shared (derivations §12).
+    """
     X = aux.state_grid.centres()
     tx = aux.A @ X.T
+    if aux.c is not None:
+        tx = tx + aux.c[:, None]
     if aux.nonlinear is not None:
         nl = aux.nonlinear
         tx = tx + nl.E @ phi_function(nl.phi)(nl.F @ X.T)
@@ -621,7 +627,7 @@ def make_correlated_plan(aux: AuxSubsystem, *, quad_tol: float = QUAD_TOL) -> Co
 def reference_row(aux: AuxSubsystem, ix: int, iw: int, iu: int) -> np.ndarray:
     """Straightforward ``eq:trans_prob`` for one row, for tests and spot checks (slow, no lattice)."""
     x = aux.state_grid.centres()[ix]
-    mu = aux.A @ x
+    mu = aux.A @ x + aux.constant
     if aux.nonlinear is not None:
         nl = aux.nonlinear
         mu = mu + nl.E @ phi_function(nl.phi)(nl.F @ x)

@@ -17,7 +17,7 @@ import numpy as np
 from pydantic.json_schema import GenerateJsonSchema, JsonSchemaValue
 from pydantic_core import core_schema
 
-from .spec import SpecModel
+from .spec import Coupling, SpecModel
 
 DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -29,6 +29,10 @@ YAML_FORMS: dict[str, JsonSchemaValue] = {
     "parse_matrix": {
         "description": "A matrix: a number (a 1x1 matrix) or a non-empty list of equally long rows of numbers.",
         "anyOf": [_NUMBER, {"type": "array", "items": _ROW, "minItems": 1}],
+    },
+    "parse_vector": {
+        "description": "A vector: a number (length 1) or a non-empty list of finite numbers.",
+        "anyOf": [_NUMBER, {"type": "array", "items": _NUMBER, "minItems": 1}],
     },
     "parse_box": {
         "description": "A box: one [lo, hi] pair of finite numbers with lo < hi per dimension.",
@@ -86,8 +90,7 @@ class SpecJsonSchema(GenerateJsonSchema):
 
     def model_schema(self, schema: core_schema.ModelSchema) -> JsonSchemaValue:
         out = super().model_schema(schema)
-        coupling = SpecModel.model_fields["coupling"].annotation
-        if schema["cls"] is coupling and "G" in out.get("properties", {}):
+        if schema["cls"] is Coupling and "G" in out.get("properties", {}):
             out["properties"]["G"] = {"title": out["properties"]["G"].get("title", "G"), **COUPLING_G}
         return out
 

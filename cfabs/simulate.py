@@ -184,6 +184,8 @@ class _Coupled:
     strides: np.ndarray
     r: int
     m: int
+    cbar: np.ndarray | None = None  # c̄, the one-step constant (None: zero)
+    c_aux: np.ndarray | None = None  # (c̃_1; ...; c̃_N), the M-step constant of the abstraction
 
     @classmethod
     def build(cls, spec: Spec, net: LiftedNetwork) -> _Coupled:
@@ -234,6 +236,7 @@ class _Coupled:
                                 exact=all(g.exact for g in ig)),
             xo=net.state_offsets.astype(np.int64), strides=strides,
             r=int(net.Rbar.shape[1]), m=int(net.Bbar.shape[1]),
+            cbar=net.cbar, c_aux=None if net.cbar is None else np.concatenate([a.constant for a in aux]),
         )
 
     # Π_x on the network: per coordinate (the state grids are products of axes)
@@ -323,6 +326,8 @@ def _run_batch(cp: _Coupled, x0: np.ndarray, k0: np.ndarray, R: int, T: int, rng
         noise = rng.standard_normal((M, R, cp.r))  # ς(jM + l), l = 0..M-1
         # abstract network, eq:abs_dyn, from x̂(jM) (uses the noise of the whole M-step)
         y = cp.A_aux(xh)
+        if cp.c_aux is not None:  # the constant c̃ of the M-step (docs/derivations.md §12)
+            y += cp.c_aux
         cp.D_aux.add_to(y, cp.quantize_w(cp.G_aux(xh)))
         cp.Bbar.add_to(y, nu_hat)
         if cp.nl is not None:  # M = 1 only (lift refuses nonlinear with M > 1)
@@ -333,6 +338,8 @@ def _run_batch(cp: _Coupled, x0: np.ndarray, k0: np.ndarray, R: int, T: int, rng
         nu = nu_hat + cp.K(x - xh) if not cp.K.zero else nu_hat
         for step in range(M):
             xn = cp.Phi(x)
+            if cp.cbar is not None:
+                xn += cp.cbar
             if cp.nl is not None:
                 xn += cp.nl(x)
             cp.Rbar.add_to(xn, noise[step])

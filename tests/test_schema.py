@@ -36,7 +36,8 @@ def test_cli_prints_a_2020_12_schema():
     schema = json.loads(res.stdout)
     assert schema["$schema"] == "https://json-schema.org/draft/2020-12/schema"
     assert schema["additionalProperties"] is False
-    assert {"version", "name", "M", "subsystems", "coupling"} <= set(schema["required"])
+    assert {"version", "name", "M", "subsystems"} <= set(schema["required"])
+    assert "coupling" not in schema["required"]  # optional: a single system has none (issue 15)
 
 
 def test_shipped_schema_file_is_fresh():
@@ -108,9 +109,6 @@ MUTATIONS = {
     "negative width": _set(-0.004, "subsystems", 2, "grid", "state"),
     "version 2": _set(2, "version"),
     "M as a word": _set("two", "M"),
-    "missing coupling": _drop("coupling"),
-    "missing D": _drop("subsystems", 0, "D"),
-    "missing certificate X22": _drop("subsystems", 3, "certificate", "X22"),
     "subsystems empty": _set([], "subsystems"),
 }
 
@@ -126,6 +124,27 @@ def test_mutation_rejected_by_schema_is_rejected_by_check(name, validator, tmp_p
     res = CliRunner().invoke(app, ["check", str(path)], catch_exceptions=False)
     assert res.exit_code == 2, (name, res.stdout, res.stderr)
     assert "mutated.yaml" in res.stderr
+
+
+#: keys that are required only when a subsystem has internal inputs (issue 15: a single system needs none)
+CONDITIONAL = {
+    "missing coupling": _drop("coupling"),
+    "missing D": _drop("subsystems", 0, "D"),
+    "missing certificate X22": _drop("subsystems", 3, "certificate", "X22"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(CONDITIONAL))
+def test_conditionally_required_keys_are_rejected_by_check(name, validator, tmp_path):
+    """The schema cannot express "required when p > 0", so it accepts these; check refuses them (exit 2)."""
+    data = yaml.safe_load(CASE1.read_text())
+    CONDITIONAL[name](data)
+    assert validator.is_valid(data)
+    path = tmp_path / "mutated.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    res = CliRunner().invoke(app, ["check", str(path)], catch_exceptions=False)
+    assert res.exit_code == 2, (name, res.stdout, res.stderr)
+    assert "required key is missing" in res.stderr
 
 
 def test_unmutated_dump_passes_both(validator, tmp_path):

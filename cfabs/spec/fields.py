@@ -59,6 +59,19 @@ def parse_matrix(v: Any, *, allow_inf: bool = False) -> FloatArray:
     return arr
 
 
+def parse_vector(v: Any) -> FloatArray:
+    """A number (length 1) or a non-empty list of finite numbers, as a 1-D array."""
+    if is_number(v):
+        arr = np.array([float(v)])
+    elif isinstance(v, list) and v and all(is_number(x) for x in v):
+        arr = np.array(v, dtype=float)
+    else:
+        raise ValueError(f"expected a vector (a number, or a list of numbers like [1.0, 0.0]), found {describe(v)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"entries must be finite, found {v}")
+    return arr
+
+
 def parse_box(v: Any) -> FloatArray:
     """A list of ``[lo, hi]`` pairs, one per dimension, with finite lo < hi."""
     if not (isinstance(v, list) and v):

@@ -177,7 +177,10 @@ def _parse(text: str, source: FsPath | None, limits: SpecLimits) -> Spec:
     if net is not None and isinstance(net.mu, list) and len(net.mu) != len(subs):
         issues.append(issue(("network", "mu"), f"expected a scalar or {len(subs)} weights (one per subsystem after count "
                                                f"expansion), found {len(net.mu)}"))
-    G, g_issues = build_coupling(model.coupling.G, subs, source, issue, limits)
+    if model.coupling is None:
+        G, g_issues = _no_coupling(subs, issue)
+    else:
+        G, g_issues = build_coupling(model.coupling.G, subs, source, issue, limits)
     issues += g_issues
     if G is not None:
         issues += _coupling_issues(G, subs, origin, model.M, limits, issue)
@@ -201,10 +204,37 @@ def _expand(model: SpecModel, issue: Issue) -> tuple[list[Subsystem], list[int],
             if nm in names:
                 issues.append(issue(("subsystems", k, "name"), f"subsystem name {nm!r} is already used by subsystems[{names[nm]}]"))
             names[nm] = k
+        full = _filled(s)
         for nm in expanded:
-            subs.append(s if s.count == 1 else s.model_copy(update={"name": nm, "count": 1}))
+            subs.append(full if s.count == 1 else full.model_copy(update={"name": nm, "count": 1}))
             origin.append(k)
     return subs, origin, issues
+
+
+def _filled(s: Subsystem) -> Subsystem:
+    """``s`` with its optional parts explicit: D (n x 0), c (0) and, without internal inputs, X11, X12, X22 (0)."""
+    n = s.n
+    upd: dict[str, Any] = {}
+    if s.D is None:
+        upd["D"] = np.zeros((n, 0))
+    if s.c is None:
+        upd["c"] = np.zeros(n)
+    cert = s.certificate
+    if cert is not None and s.p == 0 and (cert.X11 is None or cert.X12 is None or cert.X22 is None):
+        upd["certificate"] = cert.model_copy(update={
+            "X11": np.zeros((0, 0)) if cert.X11 is None else cert.X11,
+            "X12": np.zeros((0, n)) if cert.X12 is None else cert.X12,
+            "X22": np.zeros((n, n)) if cert.X22 is None else cert.X22})
+    return s.model_copy(update=upd) if upd else s
+
+
+def _no_coupling(subs: list[Subsystem], issue: Issue) -> tuple[FloatArray | None, list[SpecIssue]]:
+    """Without ``coupling:`` G is the empty (0 x sum n_i) matrix; that needs p_i = 0 (no D) everywhere."""
+    coupled = [s.name for s in subs if s.p]
+    if coupled:
+        return None, [issue(("coupling",), f"required key is missing: coupling (w = G x) is needed because subsystem "
+                                           f"{coupled[0]!r} has internal inputs (D); omit D for an uncoupled subsystem")]
+    return np.zeros((0, sum(s.n for s in subs))), []
 
 
 def _initial_state(model: SpecModel, subs: list[Subsystem], issue: Issue) -> tuple[FloatArray, list[SpecIssue]]:

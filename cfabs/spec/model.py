@@ -18,7 +18,8 @@ import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from ..errors import SpecIssue
-from .fields import describe, is_number, parse_box, parse_matrix, parse_widths
+from ..nonlinear import parse_input_map
+from .fields import describe, is_number, parse_box, parse_matrix, parse_vector, parse_widths
 from .types import FloatArray
 from .yaml_source import Path, SourceMap, format_path
 
@@ -117,9 +118,9 @@ class Certificate(_Model):
     K: FloatArray | None = None
     kappa_hat: float
     pi: float = Field(gt=0)
-    X11: FloatArray
-    X12: FloatArray
-    X22: FloatArray
+    X11: FloatArray | None = None  # optional only without internal inputs (p' = 0: a single system)
+    X12: FloatArray | None = None
+    X22: FloatArray | None = None  # default 0 when p' = 0
 
     @field_validator("Mtilde", "K", "X11", "X12", "X22", mode="before")
     @classmethod
@@ -135,14 +136,20 @@ class Certificate(_Model):
 
 
 class Subsystem(_Model):
-    """One subsystem ``x+ = A x + [E phi(F x)] + B u + D w + R noise``."""
+    """One subsystem ``x+ = A x + [E phi(F x)] + B u + D w + c + R noise`` (``B h(u)`` with ``input_map``).
+
+    ``D`` is optional (no internal input: p = 0, e.g. a single system); ``c`` is an
+    optional constant n-vector (default 0).
+    """
 
     name: str = Field(min_length=1)
     count: int = Field(default=1, ge=1)
     A: FloatArray
     B: FloatArray | None = None
-    D: FloatArray
+    D: FloatArray | None = None
+    c: FloatArray | None = None
     R: FloatArray
+    input_map: tuple[str, ...] | None = None
     nonlinear: Nonlinear | None = None
     sets: Sets
     grid: Grid
@@ -152,6 +159,16 @@ class Subsystem(_Model):
     @classmethod
     def _matrices(cls, v: Any) -> FloatArray | None:
         return None if v is None else parse_matrix(v)
+
+    @field_validator("c", mode="before")
+    @classmethod
+    def _constant(cls, v: Any) -> FloatArray | None:
+        return None if v is None else parse_vector(v)
+
+    @field_validator("input_map", mode="before")
+    @classmethod
+    def _input_map(cls, v: Any) -> tuple[str, ...] | None:
+        return None if v is None else parse_input_map(v)
 
     @field_validator("name")
     @classmethod
@@ -171,7 +188,17 @@ class Subsystem(_Model):
 
     @property
     def p(self) -> int:
-        return int(self.D.shape[1])
+        return 0 if self.D is None else int(self.D.shape[1])
+
+    @property
+    def D_matrix(self) -> FloatArray:
+        """D, or the n x 0 matrix without internal inputs."""
+        return np.zeros((self.n, 0)) if self.D is None else self.D
+
+    @property
+    def constant(self) -> FloatArray:
+        """c, or the zero n-vector."""
+        return np.zeros(self.n) if self.c is None else self.c
 
 
 class Network(_Model):
@@ -240,7 +267,7 @@ class SpecModel(_Model):
     epsilon: float = Field(gt=0)
     initial_state: float | list[float]
     subsystems: list[Subsystem] = Field(min_length=1)
-    coupling: Coupling
+    coupling: Coupling | None = None  # optional when no subsystem has internal inputs (G is then (0 x sum n_i))
     network: Network | None = None
 
     @field_validator("version", mode="before")

@@ -11,7 +11,7 @@ from collections.abc import Callable
 import numpy as np
 
 from ..errors import SpecIssue
-from ..nonlinear import true_slope_range
+from ..nonlinear import input_map_dims, true_slope_range
 from .model import InputPoints, Subsystem
 from .types import FloatArray
 from .yaml_source import Path
@@ -43,8 +43,19 @@ def _dynamics_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None], 
         bad(("A",), f"A must be square (n x n), found {shape_of(s.A)}")
     if s.B is not None and s.B.shape[0] != n:
         bad(("B",), f"B must have n = {n} rows (n x m), found {shape_of(s.B)}")
-    if s.D.shape[0] != n:
+    if s.D is not None and s.D.shape[0] != n:
         bad(("D",), f"D must have n = {n} rows (n x p), found {shape_of(s.D)}")
+    if s.D is None and (s.sets.internal is not None or s.grid.internal is not None):
+        bad(("D",), "required key is missing: D (n x p) is needed because the subsystem declares an internal "
+                    f"{'set' if s.sets.internal is not None else 'grid'}; omit those too for an uncoupled subsystem")
+    if s.c is not None and s.c.size != n:
+        bad(("c",), f"c must be an n-vector with n = {n} entries, found {s.c.size}")
+    if s.input_map is not None:
+        if s.B is None:
+            bad(("input_map",), "input_map needs B (x+ = ... + B h(u)): B must have one column per component of h")
+        elif s.B.shape[1] != len(s.input_map):
+            bad(("input_map",), f"input_map has {len(s.input_map)} component(s) but B has m = {s.B.shape[1]} column(s); "
+                                "B needs one column per component of h")
     if s.R.shape[0] != n:
         bad(("R",), f"R must have n = {n} rows (n x r), found {shape_of(s.R)}")
     if s.nonlinear is not None:
@@ -65,20 +76,36 @@ def _dynamics_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None], 
                                    f"construction Eq_88a is one-step), found M = {M}"))
 
 
+def input_dim(s: Subsystem) -> int:
+    """Dimension of the external input u: m, or the input box's with ``input_map`` (h maps it to B's m columns)."""
+    if s.input_map is not None and s.sets.input is not None:
+        return int(s.sets.input.shape[0])
+    return s.m
+
+
+def p_aux(s: Subsystem, M: MValue) -> int:
+    """Internal inputs of the auxiliary subsystem: p for M = 1, n for M > 1, 0 without internal inputs."""
+    return 0 if s.p == 0 else (s.p if M == 1 else s.A.shape[0])
+
+
 def _set_issues(s: Subsystem, bad: Callable[[Path, str], None]) -> None:
-    n, m = s.A.shape[0], s.m
+    n, m = s.A.shape[0], input_dim(s)
     if s.sets.state.shape[0] != n:
         bad(("sets", "state"), f"state box needs one [lo, hi] per state dimension: expected {n}, found {s.sets.state.shape[0]}")
     if m and s.sets.input is None:
         bad(("sets",), f"sets.input is required because B has m = {m} input(s)")
-    if s.sets.input is not None and s.sets.input.shape[0] != m:
+    if s.input_map is not None and s.sets.input is not None:
+        used = input_map_dims(s.input_map)
+        if used > m:
+            bad(("input_map",), f"input_map uses u{used - 1} but the input box has {m} dimension(s)")
+    elif s.sets.input is not None and s.sets.input.shape[0] != m:
         bad(("sets", "input"), f"input box needs one [lo, hi] per input: expected m = {m}, found {s.sets.input.shape[0]}")
-    if s.sets.internal is not None and s.sets.internal.shape[0] != s.p:
+    if s.sets.internal is not None and s.D is not None and s.sets.internal.shape[0] != s.p:
         bad(("sets", "internal"), f"internal box needs one [lo, hi] per internal input: expected p = {s.p}, found {s.sets.internal.shape[0]}")
 
 
 def _input_grid_issues(s: Subsystem, bad: Callable[[Path, str], None]) -> None:
-    g, m = s.grid, s.m
+    g, m = s.grid, input_dim(s)
     if m and g.input is None:
         bad(("grid",), f"grid.input is required because B has m = {m} input(s)")
     if isinstance(g.input, InputPoints):
@@ -110,9 +137,9 @@ def _grid_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None]) -> N
             bad(("grid", "state"), f"cell width {g.state.tolist()} does not divide the state box {s.sets.state.tolist()} "
                                    f"(that gives {np.round(counts, 6).tolist()} cells); choose a width that divides hi - lo")
     _input_grid_issues(s, bad)
-    p_aux = s.p if M == 1 else n
-    if isinstance(g.internal, np.ndarray) and isinstance(M, int) and g.internal.size not in (1, p_aux):
-        bad(("grid", "internal"), f"expected one width or {p_aux} widths (internal inputs of the auxiliary subsystem), found {g.internal.size}")
+    pa = p_aux(s, M)
+    if isinstance(g.internal, np.ndarray) and isinstance(M, int) and g.internal.size not in (1, pa):
+        bad(("grid", "internal"), f"expected one width or {pa} widths (internal inputs of the auxiliary subsystem), found {g.internal.size}")
 
 
 def _symmetric(arr: FloatArray) -> bool:
@@ -124,7 +151,7 @@ def _certificate_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None
     if c is None:
         return
     n, m = s.A.shape[0], s.m
-    p_aux = s.p if M == 1 else n
+    pa = p_aux(s, M)
     if c.Mtilde.shape != (n, n):
         bad(("certificate", "Mtilde"), f"Mtilde must be n x n = {n}x{n}, found {shape_of(c.Mtilde)}")
     elif not _symmetric(c.Mtilde):
@@ -136,11 +163,20 @@ def _certificate_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None
     if c.K is not None and c.K.shape != (m, n):
         bad(("certificate", "K"), f"K must be m x n = {m}x{n}, found {shape_of(c.K)}"
                                   + ("; this subsystem has no input, so omit K" if m == 0 else ""))
+    if s.input_map is not None and c.K is not None and np.any(c.K):
+        bad(("certificate", "K"), "with input_map the interface Eq_2555 is nu = nu_hat (K = 0): h(nu_hat + K (x - x_hat)) "
+                                  "is not B-linear in x - x_hat; omit K (a linear map belongs in B)")
     if isinstance(M, int):
-        for key, shape in (("X11", (p_aux, p_aux)), ("X12", (p_aux, n)), ("X22", (n, n))):
-            arr: FloatArray = getattr(c, key)
+        for key, shape in (("X11", (pa, pa)), ("X12", (pa, n)), ("X22", (n, n))):
+            got: FloatArray | None = getattr(c, key)
+            if got is None:
+                if pa:
+                    bad(("certificate", key), f"required key is missing: the auxiliary subsystem has p' = {pa} internal "
+                                              "input(s) (only a subsystem without internal inputs may omit X11, X12, X22)")
+                continue
+            arr: FloatArray = got
             if arr.shape != shape:
-                bad(("certificate", key), f"{key} must be {shape[0]}x{shape[1]} (p' = {p_aux} internal inputs "
+                bad(("certificate", key), f"{key} must be {shape[0]}x{shape[1]} (p' = {pa} internal inputs "
                                           f"of the auxiliary subsystem for M = {M}, n = {n}), found {shape_of(arr)}")
             elif key != "X12" and not _symmetric(arr):
                 bad(("certificate", key), f"{key} must be symmetric")

@@ -66,8 +66,11 @@ def certificate_to_yaml(c: Certificate) -> dict[str, Any]:
     out: dict[str, Any] = {"Mtilde": _matrix(c.Mtilde)}
     if c.K is not None and c.K.size:
         out["K"] = _matrix(c.K)
-    out.update({"kappa_hat": float(c.kappa_hat), "pi": float(c.pi),
-                "X11": _matrix(c.X11), "X12": _matrix(c.X12), "X22": _matrix(c.X22)})
+    out.update({"kappa_hat": float(c.kappa_hat), "pi": float(c.pi)})
+    for key in ("X11", "X12", "X22"):  # without internal inputs (p' = 0) X11, X12 are empty: omitted
+        X = getattr(c, key)
+        if X is not None and X.size and not (key == "X22" and c.X11 is not None and c.X11.size == 0 and not np.any(X)):
+            out[key] = _matrix(X)
     return out
 
 

@@ -20,6 +20,8 @@ def _key_parts(aux: AuxSubsystem) -> list[np.ndarray]:
              aux.state_grid.counts, aux.internal_grid.starts, aux.internal_grid.steps, aux.internal_grid.counts]
     if nl is not None:
         parts += [nl.E, nl.F, np.frombuffer(nl.phi.encode(), dtype=np.uint8)]
+    if aux.c is not None:  # only a nonzero constant: keys of specs without one are unchanged
+        parts += [np.frombuffer(b"c", dtype=np.uint8), aux.c]
     return [np.ascontiguousarray(a) for a in parts]
 
 
