@@ -144,7 +144,8 @@ def certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFA
     gain_sets = [[fixed[k].K if k in fixed and fixed[k].K is not None else np.zeros((c.aux.m, c.aux.n))
                   for k, c in enumerate(classes)]]
     # K ≠ 0 makes the concrete input K(x − x̂) + ν̂ continuous: only for box input sets, not finite ones
-    finite_inputs = any(isinstance(spec.subsystems[c.members[0]].grid.input, InputPoints) for c in classes)
+    finite_inputs = any(isinstance(spec.subsystems[c.members[0]].grid.input, InputPoints)
+                        or spec.subsystems[c.members[0]].input_map is not None for c in classes)  # input_map: K = 0 too
     sdp_gain = [k not in fixed and c.aux.m > 0 and gain_is_free(c.aux.B) for k, c in enumerate(classes)]
     if any(c.aux.m for c in classes) and not finite_inputs:
         lqr = [gain_sets[0][k] if k in fixed else lqr_gain(_effective_A(c.aux), c.aux.B) for k, c in enumerate(classes)]
