@@ -115,7 +115,7 @@ def network_constants(report: CheckReport) -> NetworkConstants:
     beta = np.array([s.beta for s in subs])
     q = np.array([s.q_state for s in subs])
     base_kappa = float(min(1.0 - c.kappa_hat for c in certs))
-    psi_local = float(sum(m * s.psi_coefficient * s.q_state ** 2 for m, s in zip(mu, subs)))
+    psi_local = float(sum(m * s.psi_coefficient * s.q_effective ** 2 for m, s in zip(mu, subs)))  # q + ‖E_d‖γ (§14)
     if np.any(beta > 0):
         admissible = float(min(m * (1.0 - c.kappa_hat) * lm for m, c, lm in zip(mu, certs, lmins)))
         mu_bar = min(report.spec.mu_bar, admissible)

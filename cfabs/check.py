@@ -35,6 +35,12 @@ class SubsystemCheck:
     beta: float
     quantization: Quantization = "radius"
     problem: str = ""
+    q_disturbance: float = 0.0  # ‖E_d‖ γ_i: the disturbance's quantisation error, added to q_i in ψ_i (derivations §14)
+
+    @property
+    def q_effective(self) -> float:
+        """q_i + ‖E_d‖ γ_i: the bound on the additive error term of ``Eq_555a`` (q_i without a disturbance)."""
+        return self.q_state + self.q_disturbance
 
     @property
     def has_certificate(self) -> bool:
@@ -46,7 +52,7 @@ class SubsystemCheck:
         out = self.aux.to_dict(self.quantization)
         out["local_lmi"] = lmi
         out["constants"] = {"alpha": self.alpha, "kappa": self.kappa, "psi_coefficient": self.psi_coefficient,
-                            "psi": None if self.psi_coefficient is None else self.psi_coefficient * self.q_state ** 2}
+                            "psi": None if self.psi_coefficient is None else self.psi_coefficient * self.q_effective ** 2}
         return out
 
 
@@ -180,14 +186,15 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     for a in net.subsystems:
         q = a.state_grid.error(quantization)
         beta = a.internal_grid.error(quantization)
+        qd = a.disturbance_error(quantization)
         c = a.certificate
         if c is None:
-            results.append(SubsystemCheck(a, None, None, None, None, q, beta, quantization, "no certificate"))
+            results.append(SubsystemCheck(a, None, None, None, None, q, beta, quantization, "no certificate", qd))
             continue
         shape_problem = _certificate_shape_problem(a)
         if shape_problem:
             problems.append(f"{a.name}: {shape_problem}")
-            results.append(SubsystemCheck(a, None, None, None, None, q, beta, quantization, shape_problem))
+            results.append(SubsystemCheck(a, None, None, None, None, q, beta, quantization, shape_problem, qd))
             continue
         key = local_key(a)
         if key not in seen:
@@ -195,7 +202,7 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
         outcome = seen[key]
         results.append(SubsystemCheck(
             a, outcome, alpha_coefficient(c), 1.0 - c.kappa_hat, psi_coefficient(c, a.nonlinear is not None), q, beta,
-            quantization))
+            quantization, q_disturbance=qd))
     mu = spec.mu if spec.mu is not None else np.ones(net.N)
     have_all = all(r.local_lmi is not None for r in results)
     comp = network_lmi(net.G_aux, [a.certificate for a in net.subsystems], mu, tol) if have_all else None

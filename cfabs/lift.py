@@ -72,6 +72,31 @@ class AuxSubsystem:
     c: np.ndarray | None = None  # c̃_i = (Σ_{n<M} Φ^n c̄)_i; None: zero
     input_points: np.ndarray | None = None  # with input_map: the input grid points u whose images h(u) are `inputs`
     input_map: tuple[str, ...] | None = None
+    disturbance_gain: np.ndarray | None = None  # E_d (n x q): d enters as E_d d (M = 1)
+    disturbance_grid: InternalGrid | None = None  # representative disturbances d̂ (the MDP's extra ŵ dimensions)
+
+    @property
+    def n_disturbance(self) -> int:
+        """Representative disturbances per internal input: 1 without a disturbance."""
+        return 1 if self.disturbance_grid is None else self.disturbance_grid.size
+
+    def mdp_internal_points(self) -> np.ndarray:
+        """The MDP's adversarial inputs (ŵ, d̂), shape (n_w · n_d, p' + q): ŵ slow, d̂ fast."""
+        W = self.internal_grid.points()
+        if self.disturbance_grid is None:
+            return W
+        Dp = self.disturbance_grid.points()
+        return np.concatenate([np.repeat(W, Dp.shape[0], axis=0), np.tile(Dp, (W.shape[0], 1))], axis=1)
+
+    def mdp_D(self) -> np.ndarray:
+        """[D̃_i, E_d]: the gain of the MDP's adversarial inputs (D̃_i without a disturbance)."""
+        return self.D if self.disturbance_gain is None else np.concatenate([self.D, self.disturbance_gain], axis=1)
+
+    def disturbance_error(self, quantization: Quantization = "radius") -> float:
+        """‖E_d‖₂ γ_i with γ_i the disturbance grid's quantisation error (0 without one; derivations §14)."""
+        if self.disturbance_grid is None or self.disturbance_gain is None:
+            return 0.0
+        return float(np.linalg.norm(self.disturbance_gain, 2)) * self.disturbance_grid.error(quantization)
 
     @property
     def constant(self) -> np.ndarray:
@@ -101,7 +126,7 @@ class AuxSubsystem:
     def mdp_shape(self) -> tuple[int, int, int, int]:
         """(n_x, n_w, n_u, n_x + 1): sizes of the finite MDP, sink last."""
         nx = self.state_grid.size
-        return nx, self.internal_grid.size, self.inputs.shape[0], nx + 1
+        return nx, self.internal_grid.size * self.n_disturbance, self.inputs.shape[0], nx + 1
 
     def mdp_entries(self) -> int:
         nx, nw, nu, nxp = self.mdp_shape()
@@ -128,6 +153,8 @@ class AuxSubsystem:
                 "quantization": quantization,
                 "q_state": self.state_grid.error(quantization),
                 "beta": self.internal_grid.error(quantization),
+                "disturbances": self.n_disturbance,
+                "disturbance_error": self.disturbance_error(quantization),
             },
         }
 
@@ -256,12 +283,20 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
             noise_cov=covs[i], nonlinear=s.nonlinear, state_set=s.sets.state, input_set=s.sets.input,
             internal_set=W, state_grid=state_grids[i], internal_grid=igrid, inputs=inputs, certificate=s.certificate,
             c=ci.copy() if np.any(ci) else None, input_points=points if s.input_map is not None else None,
-            input_map=s.input_map,
+            input_map=s.input_map, **_disturbance(s),
         ))
     if issues:
         raise SpecError(issues, _src(spec))
     return LiftedNetwork(spec=spec, M=M, subsystems=aux, G_aux=G_aux, Phi=Phi, Bbar=Bbar, Rbar=Rbar,
                          state_offsets=xo, internal_offsets=wo, cbar=cbar if np.any(cbar) else None)
+
+
+def _disturbance(s: Any) -> dict[str, Any]:
+    """The disturbance gain and grid of spec subsystem ``s`` (cells of the given width centred on its set)."""
+    d = s.disturbance
+    if d is None:
+        return {}
+    return {"disturbance_gain": d.gain, "disturbance_grid": internal_grid_from_width(d.set, d.grid)}
 
 
 def _inputs(spec: Spec, i: int) -> tuple[np.ndarray, np.ndarray | SpecIssue]:

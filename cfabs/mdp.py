@@ -249,8 +249,8 @@ def mean_terms(aux: AuxSubsystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         tx = tx + nl.E @ phi_function(nl.phi)(nl.F @ X.T)
     n = aux.n
     tu = aux.B @ aux.inputs.T if aux.m else np.zeros((n, aux.inputs.shape[0]))
-    W = aux.internal_grid.points()
-    tw = aux.D @ W.T if aux.p else np.zeros((n, 1))
+    W = aux.mdp_internal_points()  # (ŵ, d̂): a disturbance is one more adversarial input (derivations §14)
+    tw = aux.mdp_D() @ W.T if W.shape[1] else np.zeros((n, 1))
     return tx, tu, tw
 
 
@@ -633,8 +633,9 @@ def reference_row(aux: AuxSubsystem, ix: int, iw: int, iu: int) -> np.ndarray:
         mu = mu + nl.E @ phi_function(nl.phi)(nl.F @ x)
     if aux.m:
         mu = mu + aux.B @ aux.inputs[iu]
-    if aux.p:
-        mu = mu + aux.D @ aux.internal_grid.points()[iw]
+    W = aux.mdp_internal_points()
+    if W.shape[1]:
+        mu = mu + aux.mdp_D() @ W[iw]
     g = aux.state_grid
     sig = np.sqrt(np.diag(aux.noise_cov))
     per = []

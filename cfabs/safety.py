@@ -123,7 +123,7 @@ def internal_mask(aux: AuxSubsystem, box: np.ndarray) -> np.ndarray:
     """
     g = aux.internal_grid
     if g.dim == 0:
-        return np.ones(1, dtype=bool)
+        return np.ones(aux.n_disturbance, dtype=bool)  # every disturbance d̂ stays adversarial
     allowed = []
     for d in range(g.dim):
         pts = g.axis(d)
@@ -134,7 +134,8 @@ def internal_mask(aux: AuxSubsystem, box: np.ndarray) -> np.ndarray:
         tol = 1e-9 * max(s, 1e-300)
         allowed.append((lo_edge <= box[d, 1] + tol) & (hi_edge >= box[d, 0] - tol))
     mesh = np.meshgrid(*allowed, indexing="ij")
-    return np.logical_and.reduce([m.ravel() for m in mesh])
+    mask: np.ndarray = np.logical_and.reduce([m.ravel() for m in mesh])
+    return np.repeat(mask, aux.n_disturbance)  # the MDP's ŵ index is (ŵ, d̂) with d̂ fastest
 
 
 def safe_internal_boxes(lifted: LiftedNetwork, masks: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -186,6 +186,9 @@ class _Coupled:
     m: int
     cbar: np.ndarray | None = None  # c̄, the one-step constant (None: zero)
     c_aux: np.ndarray | None = None  # (c̃_1; ...; c̃_N), the M-step constant of the abstraction
+    E_d: _Op | None = None  # block-diagonal disturbance gains (M = 1); None: no disturbance
+    d_set: np.ndarray | None = None  # (Σq, 2): d is drawn uniformly from this box each step
+    d_grid: InternalGrid | None = None  # Π_d, the disturbance grids side by side
 
     @classmethod
     def build(cls, spec: Spec, net: LiftedNetwork) -> _Coupled:
@@ -237,6 +240,7 @@ class _Coupled:
             xo=net.state_offsets.astype(np.int64), strides=strides,
             r=int(net.Rbar.shape[1]), m=int(net.Bbar.shape[1]),
             cbar=net.cbar, c_aux=None if net.cbar is None else np.concatenate([a.constant for a in aux]),
+            **_disturbances(spec, net),
         )
 
     # Π_x on the network: per coordinate (the state grids are products of axes)
@@ -257,6 +261,21 @@ class _Coupled:
 
     def per_subsystem_any(self, mask: np.ndarray) -> np.ndarray:
         return np.logical_or.reduceat(mask, self.xo[:-1], axis=1)
+
+
+def _disturbances(spec: Spec, net: LiftedNetwork) -> dict[str, Any]:
+    """E_d, the disturbance box and Π_d of the network (empty without disturbances)."""
+    aux = net.subsystems
+    if all(a.disturbance_grid is None for a in aux):
+        return {}
+    gains = [a.disturbance_gain if a.disturbance_gain is not None else np.zeros((a.n, 0)) for a in aux]
+    qs = [g.shape[1] for g in gains]
+    boxes = [s.disturbance.set for s in spec.subsystems if s.disturbance is not None]
+    grids = [a.disturbance_grid for a in aux if a.disturbance_grid is not None]
+    return {"E_d": _Op(_block(gains, [a.n for a in aux], qs)), "d_set": np.concatenate(boxes, axis=0),
+            "d_grid": InternalGrid(starts=np.concatenate([g.starts for g in grids]), steps=np.concatenate([g.steps for g in grids]),
+                                   counts=np.concatenate([g.counts for g in grids]).astype(np.int64),
+                                   errors=np.concatenate([g.errors for g in grids]), exact=False)}
 
 
 class _Inputs:
@@ -334,12 +353,18 @@ def _run_batch(cp: _Coupled, x0: np.ndarray, k0: np.ndarray, R: int, T: int, rng
             y += cp.nl(xh)
         for idx, op in enumerate(cp.noise_maps):  # ς(jM + M - 1 - idx) enters through Φ^idx R̄
             op.add_to(y, noise[M - 1 - idx])
+        d = None
+        if cp.E_d is not None and cp.d_set is not None and cp.d_grid is not None:  # M = 1: d̂ = Π_d(d), derivations §14
+            d = rng.uniform(cp.d_set[:, 0], cp.d_set[:, 1], (R, cp.d_set.shape[0]))
+            cp.E_d.add_to(y, cp.d_grid.quantize(d, extend=True))
         # concrete network, one step at a time; the interface Eq_2555 acts at k = jM + M - 1 only
         nu = nu_hat + cp.K(x - xh) if not cp.K.zero else nu_hat
         for step in range(M):
             xn = cp.Phi(x)
             if cp.cbar is not None:
                 xn += cp.cbar
+            if d is not None and cp.E_d is not None:
+                cp.E_d.add_to(xn, d)
             if cp.nl is not None:
                 xn += cp.nl(x)
             cp.Rbar.add_to(xn, noise[step])

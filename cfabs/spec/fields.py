@@ -72,8 +72,8 @@ def parse_vector(v: Any) -> FloatArray:
     return arr
 
 
-def parse_box(v: Any) -> FloatArray:
-    """A list of ``[lo, hi]`` pairs, one per dimension, with finite lo < hi."""
+def parse_box(v: Any, *, closed: bool = False) -> FloatArray:
+    """A list of ``[lo, hi]`` pairs, one per dimension, with finite lo < hi (lo <= hi when ``closed``)."""
     if not (isinstance(v, list) and v):
         raise ValueError(f"expected a box: a list of [lo, hi] pairs such as [[0.0, 0.5]], found {describe(v)}")
     for d, pair in enumerate(v):
@@ -83,10 +83,10 @@ def parse_box(v: Any) -> FloatArray:
     if not np.all(np.isfinite(arr)):
         d = int(np.argwhere(~np.isfinite(arr))[0][0])
         raise ValueError(f"dimension {d}: bounds must be finite, found {v[d]}")
-    bad = np.nonzero(arr[:, 0] >= arr[:, 1])[0]
+    bad = np.nonzero(arr[:, 0] > arr[:, 1] if closed else arr[:, 0] >= arr[:, 1])[0]
     if bad.size:
         d = int(bad[0])
-        raise ValueError(f"dimension {d}: empty or inverted interval [{v[d][0]}, {v[d][1]}]; expected lo < hi")
+        raise ValueError(f"dimension {d}: empty or inverted interval [{v[d][0]}, {v[d][1]}]; expected lo {'<=' if closed else '<'} hi")
     return arr
 
 

@@ -111,6 +111,33 @@ class Grid(_Model):
         return parse_widths(v)
 
 
+class Disturbance(_Model):
+    """A bounded external disturbance d ∈ ``set`` entering as ``gain · d``, quantised with cell width ``grid``.
+
+    The abstraction treats it as an adversarial input (an extra internal-input dimension of the MDP);
+    a one-point set (lo = hi) is allowed.
+    """
+
+    gain: FloatArray
+    set: FloatArray
+    grid: FloatArray
+
+    @field_validator("gain", mode="before")
+    @classmethod
+    def _gain(cls, v: Any) -> FloatArray:
+        return parse_matrix(v)
+
+    @field_validator("set", mode="before")
+    @classmethod
+    def _set(cls, v: Any) -> FloatArray:
+        return parse_box(v, closed=True)
+
+    @field_validator("grid", mode="before")
+    @classmethod
+    def _grid(cls, v: Any) -> FloatArray:
+        return parse_widths(v)
+
+
 class Certificate(_Model):
     """A candidate storage-function certificate (``Eq_7a`` with ``Eq_888a``/``Eq_88a``)."""
 
@@ -150,6 +177,7 @@ class Subsystem(_Model):
     c: FloatArray | None = None
     R: FloatArray
     input_map: tuple[str, ...] | None = None
+    disturbance: Disturbance | None = None
     nonlinear: Nonlinear | None = None
     sets: Sets
     grid: Grid

@@ -50,6 +50,16 @@ def _dynamics_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None], 
                     f"{'set' if s.sets.internal is not None else 'grid'}; omit those too for an uncoupled subsystem")
     if s.c is not None and s.c.size != n:
         bad(("c",), f"c must be an n-vector with n = {n} entries, found {s.c.size}")
+    if s.disturbance is not None:
+        dist = s.disturbance
+        q = dist.set.shape[0]
+        if dist.gain.shape != (n, q):
+            bad(("disturbance", "gain"), f"gain must be n x q = {n}x{q} (q from the set), found {shape_of(dist.gain)}")
+        if dist.grid.size not in (1, q):
+            bad(("disturbance", "grid"), f"expected one width or {q} widths, found {dist.grid.size}")
+        if M != 1:
+            out.append(top(("M",), f"subsystem {s.name!r} has a disturbance, which cfabs supports for M = 1 only "
+                                   f"(over M steps it would enter through Φ^n · gain), found M = {M}"))
     if s.input_map is not None:
         if s.B is None:
             bad(("input_map",), "input_map needs B (x+ = ... + B h(u)): B must have one column per component of h")

@@ -22,6 +22,9 @@ def _key_parts(aux: AuxSubsystem) -> list[np.ndarray]:
         parts += [nl.E, nl.F, np.frombuffer(nl.phi.encode(), dtype=np.uint8)]
     if aux.c is not None:  # only a nonzero constant: keys of specs without one are unchanged
         parts += [np.frombuffer(b"c", dtype=np.uint8), aux.c]
+    if aux.disturbance_gain is not None and aux.disturbance_grid is not None:  # likewise for a disturbance
+        g = aux.disturbance_grid
+        parts += [np.frombuffer(b"d", dtype=np.uint8), aux.disturbance_gain, g.starts, g.steps, g.counts]
     return [np.ascontiguousarray(a) for a in parts]
 
 
