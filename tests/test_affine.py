@@ -68,6 +68,10 @@ def test_mdp_probabilities_equal_the_shifted_spec(pair: tuple[cfabs.Spec, cfabs.
         Pb = cfabs.build_abstraction(b).dense()
         np.testing.assert_allclose(Pa, Pb, rtol=0, atol=1e-12)
         assert np.abs(Pa[..., :-1]).max() > 0.1  # not a trivial comparison: mass lands inside the grid
+        # c is a common shift of the x̂ term: the same lattices (shared rows, Q, span) as without it
+        pa, pb = make_plan(a), make_plan(b)
+        assert [(x.Q, x.span, x.x_outer, x.u_outer, x.w_outer) for x in pa.axes] == \
+               [(x.Q, x.span, x.x_outer, x.u_outer, x.w_outer) for x in pb.axes]
         # and the lattice kernel with c agrees with the straightforward eq:trans_prob row (which adds c itself)
         plan = make_plan(a)
         row = plan.rows(3, 4)[0, 5, 0]

@@ -93,3 +93,16 @@ def test_the_shipped_robot_has_441_states_and_121_inputs() -> None:
     u = a.input_points
     assert u is not None
     np.testing.assert_allclose(np.unique(np.round(u[:, 0], 12)), np.round(np.linspace(-1, 1, 11), 12), atol=1e-12)
+
+
+@pytest.mark.parametrize("name, shape", [("impact-robot-2d", "441·11·121"), ("impact-bas-4d", "1225·1·4")])
+def test_shipped_impact_specs_check_and_dry_run(runner, name: str, shape: str, tmp_path) -> None:
+    """Both IMPaCT examples load, check (exit 1: no certificate, nothing else wrong) and plan their MDPs."""
+    from helpers_cli import invoke
+
+    spec = SPECS / f"{name}.yaml"
+    res = invoke(runner, "check", spec)
+    assert res.exit_code == 1 and "missing" in res.stdout, res.stdout + res.stderr
+    res = invoke(runner, "abstract", spec, "--out", tmp_path / "m", "--dry-run")
+    assert res.exit_code == 0 and shape in res.stdout, res.stdout + res.stderr
+    assert not (tmp_path / "m").exists()
