@@ -235,16 +235,22 @@ class AxisPlan:
 
 
 def mean_terms(aux: AuxSubsystem) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``)."""
+    """Mean contributions (n, n_x), (n, n_u), (n, n_w) of x̂, ν̂, ŵ (``eq:abs_dyn``).
+
+    The constant c̃ is part of the x̂ term: a common shift of every value keeps its
+    lattice (differences unchanged), so lattices stay shared (derivations §12).
+    """
     X = aux.state_grid.centres()
     tx = aux.A @ X.T
+    if aux.c is not None:
+        tx = tx + aux.c[:, None]
     if aux.nonlinear is not None:
         nl = aux.nonlinear
         tx = tx + nl.E @ phi_function(nl.phi)(nl.F @ X.T)
     n = aux.n
     tu = aux.B @ aux.inputs.T if aux.m else np.zeros((n, aux.inputs.shape[0]))
-    W = aux.internal_grid.points()
-    tw = aux.D @ W.T if aux.p else np.zeros((n, 1))
+    W = aux.mdp_internal_points()  # (ŵ, d̂): a disturbance is one more adversarial input (derivations §14)
+    tw = aux.mdp_D() @ W.T if W.shape[1] else np.zeros((n, 1))
     return tx, tu, tw
 
 
@@ -621,14 +627,15 @@ def make_correlated_plan(aux: AuxSubsystem, *, quad_tol: float = QUAD_TOL) -> Co
 def reference_row(aux: AuxSubsystem, ix: int, iw: int, iu: int) -> np.ndarray:
     """Straightforward ``eq:trans_prob`` for one row, for tests and spot checks (slow, no lattice)."""
     x = aux.state_grid.centres()[ix]
-    mu = aux.A @ x
+    mu = aux.A @ x + aux.constant
     if aux.nonlinear is not None:
         nl = aux.nonlinear
         mu = mu + nl.E @ phi_function(nl.phi)(nl.F @ x)
     if aux.m:
         mu = mu + aux.B @ aux.inputs[iu]
-    if aux.p:
-        mu = mu + aux.D @ aux.internal_grid.points()[iw]
+    W = aux.mdp_internal_points()
+    if W.shape[1]:
+        mu = mu + aux.mdp_D() @ W[iw]
     g = aux.state_grid
     sig = np.sqrt(np.diag(aux.noise_cov))
     per = []

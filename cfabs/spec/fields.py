@@ -59,8 +59,21 @@ def parse_matrix(v: Any, *, allow_inf: bool = False) -> FloatArray:
     return arr
 
 
-def parse_box(v: Any) -> FloatArray:
-    """A list of ``[lo, hi]`` pairs, one per dimension, with finite lo < hi."""
+def parse_vector(v: Any) -> FloatArray:
+    """A number (length 1) or a non-empty list of finite numbers, as a 1-D array."""
+    if is_number(v):
+        arr = np.array([float(v)])
+    elif isinstance(v, list) and v and all(is_number(x) for x in v):
+        arr = np.array(v, dtype=float)
+    else:
+        raise ValueError(f"expected a vector (a number, or a list of numbers like [1.0, 0.0]), found {describe(v)}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"entries must be finite, found {v}")
+    return arr
+
+
+def parse_box(v: Any, *, closed: bool = False) -> FloatArray:
+    """A list of ``[lo, hi]`` pairs, one per dimension, with finite lo < hi (lo <= hi when ``closed``)."""
     if not (isinstance(v, list) and v):
         raise ValueError(f"expected a box: a list of [lo, hi] pairs such as [[0.0, 0.5]], found {describe(v)}")
     for d, pair in enumerate(v):
@@ -70,10 +83,10 @@ def parse_box(v: Any) -> FloatArray:
     if not np.all(np.isfinite(arr)):
         d = int(np.argwhere(~np.isfinite(arr))[0][0])
         raise ValueError(f"dimension {d}: bounds must be finite, found {v[d]}")
-    bad = np.nonzero(arr[:, 0] >= arr[:, 1])[0]
+    bad = np.nonzero(arr[:, 0] > arr[:, 1] if closed else arr[:, 0] >= arr[:, 1])[0]
     if bad.size:
         d = int(bad[0])
-        raise ValueError(f"dimension {d}: empty or inverted interval [{v[d][0]}, {v[d][1]}]; expected lo < hi")
+        raise ValueError(f"dimension {d}: empty or inverted interval [{v[d][0]}, {v[d][1]}]; expected lo {'<=' if closed else '<'} hi")
     return arr
 
 
