@@ -30,6 +30,12 @@ subsystems:
     # B: [[1.0]]          # n x m external input; needs sets.input and grid.input
     D: [[0.1]]            # n x p internal input w (from the coupling)
     R: [[0.05]]           # n x r noise gain, noise ~ N(0, I_r)
+    # c: [0.0]            # constant term: x+ = A x + B u + D w + c + R noise
+    # input_map: ["u0"]   # the input enters as B h(u): one expression in u0, u1, ... per column of B
+    # disturbance:        # a bounded external disturbance d entering as gain d (adversarial; M: 1)
+    #   gain: [[0.1]]     # n x q
+    #   set: [[-0.1, 0.1]]
+    #   grid: 0.1         # cell width
     # nonlinear:          # x+ = A x + E phi(F x) + ...; needs M: 1
     #   E: [[0.1]]
     #   F: [[0.1]]

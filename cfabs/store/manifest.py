@@ -112,6 +112,8 @@ class Subsystem(_Strict):
     init_states: list[int] | None
     io: Literal["direct", "buffered"]
     io_fallback: str | None
+    #: disturbance values per internal-grid point (the MDP's ŵ index runs over both; 1 without a disturbance)
+    disturbances: int = Field(default=1, ge=1)
 
     @field_validator("truncation", "cutoff", "lattice_error_bound", "quadrature_error_bound", "sharing_error_bound",
                      "error_bound", mode="before")
@@ -138,8 +140,9 @@ class Subsystem(_Strict):
         n_states = math.prod(self.state_grid.counts)
         if n_states != nx:
             raise ValueError(f"state_grid has {n_states} cells, shape says n_x = {nx}")
-        if math.prod(self.internal_grid.counts) != nw:
-            raise ValueError(f"internal_grid has {math.prod(self.internal_grid.counts)} points, shape says n_w = {nw}")
+        if math.prod(self.internal_grid.counts) * self.disturbances != nw:
+            raise ValueError(f"internal_grid has {math.prod(self.internal_grid.counts)} points × {self.disturbances} "
+                             f"disturbance value(s), shape says n_w = {nw}")
         if len(self.inputs) != nu or any(len(r) != self.input_dim for r in self.inputs):
             raise ValueError(f"inputs must be {nu} rows of {self.input_dim} numbers (shape says n_u = {nu})")
         if self.file != self.files[0]:

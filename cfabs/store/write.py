@@ -334,6 +334,7 @@ def _manifest(d: Path, plan: AbstractionPlan, names: list[list[str]], files: lis
                 "method": g.plan.method,
                 "init_states": init_cells(lifted, [a]) if plan.format == "prism" else None,
                 "io": files[gi].get("io", "buffered"), "io_fallback": files[gi].get("io_fallback"),
+                "disturbances": int(a.n_disturbance),
             })
     spec = lifted.spec
     return {"cfabs_abstraction": MANIFEST_VERSION, "spec": {"name": spec.name, "path": str(spec.source) if spec.source else None,
