@@ -17,15 +17,19 @@ from typing import Any
 import numpy as np
 
 from .check import CheckReport, check
+from .closed_loop import ClosedLoopExit, closed_loop_exit_mass
 from .dp import worst_case_exit
-from .errors import CertificateError, ExactGridError, SpecError
+from .errors import AbstractionError, CertificateError, ExactGridError, SpecError, UsageError
 from .exact import exact_check
 from .grid import BoxGrid, Quantization, exact_internal_grid
+from .lattice_dp import from_mdp
+from .lattice_dp import worst_case_exit as lattice_worst_case_exit
 from .lift import AuxSubsystem
 from .lmi import DEFAULT_TOL, network_lmi_matrix, xcmp_blocks
 from .spec import Certificate, Spec
 from .store.fit import open_mdps
 from .store.identity import class_key, sharing_error
+from .store.policies import PolicySet, read_policies
 from .store.read import build_abstraction
 
 #: MDPs up to this many entries are built in memory when no ``mdps`` directory is given.
@@ -214,6 +218,7 @@ class BoundReport:
     branch: int
     exit: ExitMass | None
     notes: list[str] = field(default_factory=list)
+    closed_loop: ClosedLoopExit | None = None
 
     @property
     def bound(self) -> float:
@@ -233,9 +238,23 @@ class BoundReport:
         return min(1.0, self.bound + self.exit.total + self.horizon * self.exit.truncation_total)
 
     @property
+    def closed_loop_combined(self) -> float | None:
+        """Theorem bound + closed-loop exit mass + truncation terms, clamped to 1 (None without policies/input)."""
+        if self.exit is None or self.closed_loop is None:
+            return None
+        return min(1.0, self.bound + self.closed_loop.total + self.horizon * self.exit.truncation_total)
+
+    @property
+    def headline(self) -> float:
+        """The tightest bound that covers the sink: closed-loop combined, else combined, else the theorem's."""
+        for v in (self.closed_loop_combined, self.combined_bound):
+            if v is not None:
+                return v
+        return self.bound
+
+    @property
     def vacuous(self) -> bool:
-        value = self.combined_bound if self.combined_bound is not None else self.bound
-        return value >= 1.0
+        return self.headline >= 1.0
 
     def to_dict(self) -> dict[str, Any]:
         c = self.constants
@@ -251,6 +270,11 @@ class BoundReport:
             "exit_mass_per_subsystem": None if self.exit is None else self.exit.per_subsystem,
             "exit_mass_source": None if self.exit is None else self.exit.source,
             "truncation": None if self.exit is None else self.exit.truncation_total,
+            "closed_loop_exit_mass": None if self.closed_loop is None else self.closed_loop.total,
+            "closed_loop": None if self.closed_loop is None else self.closed_loop.to_dict(),
+            "closed_loop_combined_bound": self.closed_loop_combined,
+            "closed_loop_combined_probability": (None if self.closed_loop_combined is None
+                                                 else 1.0 - self.closed_loop_combined),
             "psi": c.psi,
             "psi_local": c.psi_local,
             "psi_beta": c.psi_beta,
@@ -291,43 +315,66 @@ def require_certified(report: CheckReport) -> None:
 
 
 
+Opened = tuple[dict[str, Any], str, dict[str, float]]
+
+
+def open_exit_mdps(report: CheckReport, mdps: str | Path | Mapping[str, Any] | None = None,
+                   on_the_fly_limit: int = ON_THE_FLY_LIMIT) -> Opened | None:
+    """(MDP per subsystem, source, per-entry sharing error) for the exit masses, or None when not computable.
+
+    ``mdps`` is a directory written by ``cfabs abstract`` or a mapping from subsystem name to abstraction;
+    without it, MDPs of at most ``on_the_fly_limit`` entries are built in memory.
+    """
+    subs = [s.aux for s in report.subsystems]
+    if mdps is not None:
+        fitted = open_mdps(mdps, subs, report.spec, report.lifted.M)  # manifest error_bound has the sharing error
+        return dict(fitted.mdps), fitted.source, {}
+    if any(a.mdp_entries() > on_the_fly_limit for a in subs):
+        return None
+    cache: dict[bytes, tuple[Any, AuxSubsystem]] = {}
+    abstractions = {}
+    sharing: dict[str, float] = {}
+    for a in subs:
+        k = class_key(a)
+        if k not in cache:
+            cache[k] = (build_abstraction(a), a)
+        abstractions[a.name], rep_aux = cache[k]
+        # a member built from another (equal to 12 digits) subsystem's MDP: bound the difference per entry
+        sharing[a.name] = 0.0 if rep_aux is a else float(sharing_error(rep_aux, a))
+    return abstractions, "built in memory", sharing
+
+
+def _worst_case(ab: Any, horizon: int, progress: Callable[[int], None] | None) -> np.ndarray:
+    """Open-loop worst-case exit per state: the implicit lattice DP when it applies, else streamed rows."""
+    try:
+        plan, lat = from_mdp(ab)
+    except AbstractionError:
+        return worst_case_exit(ab, horizon, progress=progress)
+    return lattice_worst_case_exit(plan, lat, horizon, progress=progress)
+
+
 def exit_mass(report: CheckReport, cells: list[int], horizon: int,
               mdps: str | Path | Mapping[str, Any] | None = None,
               on_the_fly_limit: int = ON_THE_FLY_LIMIT,
-              progress: Callable[[str, int, int], None] | None = None) -> ExitMass | None:
+              progress: Callable[[str, int, int], None] | None = None, opened: Opened | None = None) -> ExitMass | None:
     """Worst-case sink probabilities per subsystem (convention 8), or None when not computable.
 
-    ``mdps`` is a directory written by ``cfabs abstract`` or a mapping from
-    subsystem name to abstraction; without it, MDPs of at most
-    ``on_the_fly_limit`` entries are built in memory.
+    MDPs as :func:`open_exit_mdps` (or already ``opened``).
     """
     subs = [s.aux for s in report.subsystems]
-    if mdps is None:
-        if any(a.mdp_entries() > on_the_fly_limit for a in subs):
-            return None
-        source = "built in memory"
-        cache: dict[bytes, tuple[Any, AuxSubsystem]] = {}
-        abstractions = {}
-        sharing: dict[str, float] = {}
-        for a in subs:
-            k = class_key(a)
-            if k not in cache:
-                cache[k] = (build_abstraction(a), a)
-            abstractions[a.name], rep_aux = cache[k]
-            # a member built from another (equal to 12 digits) subsystem's MDP: bound the difference per entry
-            sharing[a.name] = 0.0 if rep_aux is a else float(sharing_error(rep_aux, a))
-    else:
-        fitted = open_mdps(mdps, subs, report.spec, report.lifted.M)  # manifest error_bound has the sharing error
-        abstractions, source, sharing = dict(fitted.mdps), fitted.source, {}
+    got = opened if opened is not None else open_exit_mdps(report, mdps, on_the_fly_limit)
+    if got is None:
+        return None
+    abstractions, source, sharing = got
     values: dict[int, np.ndarray] = {}
     per: dict[str, float] = {}
     trunc: dict[str, float] = {}
     for a, cell in zip(subs, cells):
         ab = abstractions[a.name]
-        key = id(ab)
+        key = id(getattr(ab, "_backend", ab))  # members sharing one stored MDP share its backend
         if key not in values:
             step = None if progress is None else (lambda t, name=a.name: progress(name, t, horizon))
-            values[key] = worst_case_exit(ab, horizon, progress=step)
+            values[key] = _worst_case(ab, horizon, step)
         per[a.name] = float(values[key][cell])
         # per step a row of the stored MDP differs from eq:trans_prob by at most its truncation
         # (sparse cutoff) plus (n_x + 1) times the per-entry error bound, in total variation
@@ -340,7 +387,9 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
           quantization: Quantization = "radius", mdps: str | Path | Mapping[str, Any] | None = None,
           on_the_fly_limit: int = ON_THE_FLY_LIMIT, tol: float = DEFAULT_TOL,
           report: CheckReport | None = None,
-          progress: Callable[[str, int, int], None] | None = None) -> BoundReport:
+          progress: Callable[[str, int, int], None] | None = None,
+          policies: str | Path | PolicySet | None = None, input: Any = None,
+          adversary: str = "safe") -> BoundReport:
     """The ``Thm_1a`` bound for ``spec`` and, where MDPs are available, the combined bound.
 
     Parameters
@@ -354,6 +403,13 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
         The quantization error convention (convention 4).
     mdps : path or mapping, optional
         MDPs for the exit mass (see :func:`exit_mass`).
+    policies : path or PolicySet, optional
+        Policies of ``cfabs synthesize``: also the closed-loop exit mass and its combined bound
+        (:func:`cfabs.closed_loop.closed_loop_exit_mass`, ``docs/derivations.md`` §12).
+    input : number or array, optional
+        A fixed ν̂ instead of policies (a representative input of every subsystem).
+    adversary : {"safe", "full"}
+        Internal inputs of the closed-loop adversary: produced by neighbours inside their assumed sets, or all of W̃.
 
     Raises
     ------
@@ -373,17 +429,36 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     alpha_eps = const.alpha * eps ** 2
     raw, branch = theorem_bound(V0, alpha_eps, const.psi, const.kappa, T)
     notes = []
-    ex = exit_mass(rep, cells, T, mdps, on_the_fly_limit, progress)
+    opened = open_exit_mdps(rep, mdps, on_the_fly_limit)
+    ex = exit_mass(rep, cells, T, progress=progress, opened=opened)
+    closed = _closed_loop(rep, cells, T, mdps, opened, policies, input, adversary)
     if ex is None:
         biggest = max(s.aux.mdp_entries() for s in rep.subsystems)
         notes.append(f"exit mass not accounted for: no --mdps given and the largest MDP has {biggest:,} entries "
                      f"(> {on_the_fly_limit:,} built in memory); the theorem's bound assumes the abstract states never "
                      "leave the state grid")
     report_ = BoundReport(spec=spec, M=rep.lifted.M, epsilon=eps, horizon=T, quantization=quantization, constants=const, V0=V0,
-                          alpha_eps=alpha_eps, raw_bound=raw, branch=branch, exit=ex, notes=notes)
+                          alpha_eps=alpha_eps, raw_bound=raw, branch=branch, exit=ex, notes=notes,
+                          closed_loop=closed)
     if report_.vacuous:
         notes.append(_why_vacuous(report_, rep))
     return report_
+
+
+def _closed_loop(rep: CheckReport, cells: list[int], T: int, mdps: Any, opened: Opened | None,
+                 policies: str | Path | PolicySet | None, input: Any, adversary: str) -> ClosedLoopExit | None:
+    """The closed-loop exit mass under policies or a fixed ν̂ (None when neither is given)."""
+    if policies is None and input is None:
+        return None
+    if policies is not None and input is not None:
+        raise UsageError("give either policies or a fixed input, not both", "policies")
+    if opened is None:
+        raise UsageError("the closed-loop exit mass needs the MDPs: pass --mdps DIR", "mdps")
+    ps = policies
+    if policies is not None and not isinstance(policies, PolicySet):
+        ps = read_policies(policies, rep.spec, mdps if isinstance(mdps, (str, Path)) else None)
+    return closed_loop_exit_mass(rep.lifted, opened[0], cells, T, policies=ps,  # type: ignore[arg-type]
+                                 fixed=input, adversary=adversary)
 
 
 def _why_vacuous(b: BoundReport, rep: CheckReport) -> str:

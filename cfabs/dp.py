@@ -8,6 +8,7 @@ bounded memory; lattice MDPs compute ``q_values`` without materialising rows.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterator
 from typing import Protocol
 
@@ -186,3 +187,160 @@ def safety_dp(mdp: MDP, safe_mask: np.ndarray, horizon: int, *, internal_mask: n
         if progress is not None:
             progress(k + 1)
     return policy, value
+
+
+# ----------------------------------------------------------------------------- objectives on a reducer
+
+#: ``reduce(v_ext, op)`` = op over the adversary's ŵ of Σ_x' P(x' | x̂, ŵ, ν̂) v_ext(x'), shape (n_x, n_u)
+Reduce = Callable[[np.ndarray, str], np.ndarray]
+
+#: ties of the ν̂ choice: the first input within this of the best (absorbs rounding between backends)
+TIE_TOL = 1e-12
+
+
+def stream_reducer(mdp: MDP, w_mask: np.ndarray | None = None, max_bytes: int = DEFAULT_BLOCK_BYTES,
+                   cache_bytes: int = DEFAULT_CACHE_BYTES) -> Reduce:
+    """The streamed :data:`Reduce` of any :class:`MDP` (rows from ``q_values``; dense in memory when small)."""
+    nx, nw, nu, nxp = (int(s) for s in mdp.shape)
+    if w_mask is not None:
+        w_mask = np.asarray(w_mask, dtype=bool).reshape(nw)
+        if not w_mask.any():
+            raise UsageError("the adversary has no internal input to choose (empty w_mask)", "w_mask")
+    src: MDP = mdp
+    if mdp.format != "lattice" and nx * nw * nu * nxp * 8 <= cache_bytes:
+        src = DenseMDP(mdp.dense())
+
+    def reduce(v_ext: np.ndarray, op: str) -> np.ndarray:
+        q = q_values(src, v_ext, max_bytes)
+        q = q if w_mask is None else q[:, w_mask]
+        return q.max(axis=1) if op == "max" else q.min(axis=1)
+
+    return reduce
+
+
+def pick(X: np.ndarray, op: str, tie_tol: float = TIE_TOL) -> np.ndarray:
+    """Per row, the first ν̂ within ``tie_tol`` of the best (``op`` "max" or "min")."""
+    if op == "max":
+        return np.argmax(X >= X.max(axis=1, keepdims=True) - tie_tol, axis=1)
+    return np.argmax(X <= X.min(axis=1, keepdims=True) + tie_tol, axis=1)
+
+
+def closed_loop_exit(reduce: Reduce, nx: int, policy: np.ndarray, horizon: int,
+                     keep: np.ndarray | None = None) -> np.ndarray:
+    """P(reach the sink [or leave ``keep``] within ``horizon``) under ν̂ = policy[t, x̂], ŵ adversarial (max).
+
+    ``e_T = 1 − 1_K``, ``e_t = 1`` off K, else ``e_t(x) = clip(max_ŵ [P(sink | x, ŵ, π_t(x)) + Σ P e_{t+1}], 0, 1)``;
+    K = ``keep`` (default every state: the sink alone). Returns e, shape (T + 1, n_x); e[0] is the exit mass.
+    """
+    T = int(horizon)
+    pol = np.asarray(policy, dtype=np.int64)
+    if pol.ndim != 2 or pol.shape[0] < T or pol.shape[1] != nx:
+        raise UsageError(f"a policy of shape {pol.shape} does not cover T = {T} steps of {nx} states", "policies")
+    K = np.ones(nx, dtype=bool) if keep is None else np.asarray(keep, dtype=bool).reshape(nx)
+    e = np.empty((T + 1, nx))
+    e[T] = np.where(K, 0.0, 1.0)
+    v = np.ones(nx + 1)
+    rows = np.arange(nx)
+    for t in range(T - 1, -1, -1):
+        v[:nx] = e[t + 1]
+        X = reduce(v, "max")
+        e[t] = np.where(K, np.clip(X[rows, pol[t]], 0.0, 1.0), 1.0)
+    return e
+
+
+def min_exit_dp(reduce: Reduce, nx: int, horizon: int, keep: np.ndarray | None = None,
+                progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """min over ν̂, max over ŵ of P(reach the sink [or leave ``keep``] within ``horizon``) (issue 12 part 2).
+
+    As :func:`closed_loop_exit` with ``min_ν̂`` in place of the policy. Returns (policy (T, n_x), value (T + 1, n_x)).
+    """
+    T = int(horizon)
+    if T < 1:
+        raise UsageError(f"the horizon must be at least 1, found {T}", "horizon")
+    K = np.ones(nx, dtype=bool) if keep is None else np.asarray(keep, dtype=bool).reshape(nx)
+    value = np.empty((T + 1, nx))
+    policy = np.empty((T, nx), dtype=np.int32)
+    value[T] = np.where(K, 0.0, 1.0)
+    v = np.ones(nx + 1)
+    rows = np.arange(nx)
+    for k, t in enumerate(range(T - 1, -1, -1)):
+        v[:nx] = value[t + 1]
+        X = reduce(v, "max")
+        best = pick(X, "min")
+        value[t] = np.where(K, np.clip(X[rows, best], 0.0, 1.0), 1.0)
+        policy[t] = best
+        if progress is not None:
+            progress(k + 1)
+    return policy, value
+
+
+def reach_avoid_step(reduce: Reduce, v: np.ndarray, target: np.ndarray,
+                     avoid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """One Bellman step of reach-avoid: ``1`` on the target, ``0`` on avoid, else max_ν̂ min_ŵ Σ P v (sink 0)."""
+    nx = target.size
+    v_ext = np.zeros(nx + 1)
+    v_ext[:nx] = v
+    X = reduce(v_ext, "min")
+    best = pick(X, "max")
+    new = np.clip(X[np.arange(nx), best], 0.0, 1.0)
+    return np.where(target, 1.0, np.where(avoid, 0.0, new)), best
+
+
+def reach_avoid_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, horizon: int,
+                   progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Max-min P(reach ``target`` within ``horizon`` while avoiding ``avoid`` and the sink) (issue 15).
+
+    ``V_T = 1_R``, ``V_t = 1`` on R, ``0`` on the avoid set (outside R), else ``max_ν̂ min_ŵ Σ P V_{t+1}``.
+    Returns (policy (T, n_x), value (T + 1, n_x)); the policy at target states is the maximiser as well.
+    """
+    T = int(horizon)
+    if T < 1:
+        raise UsageError(f"the horizon must be at least 1, found {T}", "horizon")
+    R = np.asarray(target, dtype=bool)
+    Av = np.asarray(avoid, dtype=bool) & ~R
+    nx = R.size
+    value = np.empty((T + 1, nx))
+    policy = np.empty((T, nx), dtype=np.int32)
+    value[T] = R
+    for k, t in enumerate(range(T - 1, -1, -1)):
+        value[t], policy[t] = reach_avoid_step(reduce, value[t + 1], R, Av)
+        if progress is not None:
+            progress(k + 1)
+    return policy, value
+
+
+def reach_avoid_inf(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, tol: float, max_iter: int = 10_000,
+                    progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Infinite-horizon reach-avoid by interval iteration: lower L_k = B^k(1_R), upper U_k = B^k(1_{¬avoid}).
+
+    B is monotone and the value V* (sup over policies, inf over the adversary, of P(reach R before the avoid set
+    and the sink, ever)) is its least fixed point, so L_k ≤ V* ≤ U_k for every k (L_k is the k-step value,
+    U_0 ≥ V*). Stops at the first k with max(U_k − L_k) ≤ ``tol`` (or at ``max_iter``: the gap is then reported).
+    The k-step policy attains L_k over k steps, hence at least L_k over the infinite horizon.
+
+    Returns
+    -------
+    policy : ndarray (k, n_x), the k-step policy (``policy[t]`` at step t)
+    lower : ndarray (k + 1, n_x), ``lower[t]`` = its value from step t (``lower[0]`` = L_k)
+    upper : ndarray (n_x,), U_k
+    """
+    if not (tol > 0 and math.isfinite(tol)):
+        raise UsageError(f"the tolerance must be positive and finite, found {tol}", "tolerance")
+    R = np.asarray(target, dtype=bool)
+    Av = np.asarray(avoid, dtype=bool) & ~R
+    lows = [R.astype(float)]
+    pols: list[np.ndarray] = []
+    up = np.where(Av, 0.0, 1.0)
+    for k in range(int(max_iter)):
+        if float(np.max(up - lows[-1])) <= tol:
+            break
+        low, best = reach_avoid_step(reduce, lows[-1], R, Av)
+        up, _ = reach_avoid_step(reduce, up, R, Av)
+        lows.append(low)
+        pols.append(best.astype(np.int32))
+        if progress is not None:
+            progress(k + 1)
+    if not pols:
+        raise UsageError("the reach-avoid value is decided without a step (every state is in the target or the "
+                         "avoid set); nothing to synthesise", "reach")
+    return np.array(pols[::-1]), np.array(lows[::-1]), up

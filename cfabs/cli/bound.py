@@ -28,6 +28,12 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     sweeps: Annotated[list[str] | None, typer.Option("--sweep", help="delta=START:STOP:NUM or eps=A,B,C (repeatable).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="With --sweep: write the bound over (δ, ε) to this PNG.")] = None,
+    policies: Annotated[Path | None, typer.Option("--policies", help="Policies of `cfabs synthesize`: also the "
+                                                  "closed-loop exit mass and combined bound (needs --mdps).")] = None,
+    input_: Annotated[float | None, typer.Option("--input", help="A fixed ν̂ (every component) instead of "
+                                                 "--policies, for the closed-loop exit mass.")] = None,
+    adversary: Annotated[str, typer.Option("--adversary", help="Closed loop: internal inputs of neighbours inside "
+                                           "their assumed sets (safe, default) or all of W̃ (full).")] = "safe",
 ) -> Outcome | None:
     """The guaranteed probability that the network stays within ε of its abstraction (Thm_1a, Eq_25).
 
@@ -36,6 +42,10 @@ def run(
     """
     if quantization not in ("radius", "diameter"):
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
+    if adversary not in ("safe", "full"):
+        raise typer.BadParameter(f"expected safe or full, found {adversary!r}", param_hint="--adversary")
+    if (policies is not None or input_ is not None) and mdps is None:
+        raise typer.BadParameter("the closed-loop exit mass needs the MDPs: add --mdps DIR", param_hint="--policies")
     if plot is not None and not sweeps:
         raise typer.BadParameter("--plot needs --sweep", param_hint="--plot")
     s = load_spec(spec)
@@ -68,7 +78,8 @@ def run(
             console.print(f"  plot written to {plot}")
         return
     if json_out:
-        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep)  # type: ignore[arg-type]
+        b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
+                  policies=policies, input=input_, adversary=adversary)
     else:
         with Progress(TextColumn("exit mass: {task.description}"), BarColumn(), MofNCompleteColumn(),
                       TimeElapsedColumn(), console=stdout_console(), transient=True) as bar:
@@ -78,7 +89,7 @@ def run(
                 bar.update(task, description=f"{name}, step", completed=t, total=total)
 
             b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
-                      progress=step)
+                      progress=step, policies=policies, input=input_, adversary=adversary)
     if json_out:
         print_json(b.to_dict())
     else:
@@ -114,6 +125,12 @@ def render(b: BoundReport) -> None:
         if b.exit.truncation_total:
             table.add_row("MDP row error (T_d · Σ_i per step)", fmt_num(b.horizon * b.exit.truncation_total, 6))
         table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  P(close) ≥ {100 * (1 - b.combined_bound):.3f}%")
+    cl = b.closed_loop
+    if cl is not None and b.closed_loop_combined is not None:
+        table.add_row("exit mass (closed loop)", f"{fmt_num(cl.total, 6)}  ({cl.inputs}; adversary {cl.adversary}"
+                      + ("" if cl.adversary == "full" else f", assuming {cl.assume}") + ")")
+        table.add_row("combined bound (closed loop)",
+                      f"{fmt_num(b.closed_loop_combined, 6)}  →  P(close) ≥ {100 * (1 - b.closed_loop_combined):.3f}%")
     console.print(table)
     for n in b.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")

@@ -1,0 +1,145 @@
+"""Closed-loop exit mass (issue 12 part 1): P(some abstract subsystem reaches the sink) under given ν̂.
+
+Per subsystem ν̂ is the policy's time-varying choice (or one fixed input) and the internal input
+is adversarial: over all of W̃'s grid (``adversary="full"``), or over what the neighbours produce
+while they stay in assumed sets B_j (``"safe"``: B = the policies' safe cells, or the state sets),
+in which case the event of subsystem i is "leave B_i or reach the sink". Union bound over
+subsystems; soundness in ``docs/derivations.md`` §12.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from .dp import MDP, closed_loop_exit
+from .errors import UsageError
+from .lift import AuxSubsystem, LiftedNetwork
+from .objectives import reducer
+from .safety import internal_mask, safe_cells, safe_internal_boxes
+from .store.policies import PolicySet
+
+ADVERSARIES = ("safe", "full")
+
+
+@dataclass(frozen=True)
+class ClosedLoopExit:
+    """Per subsystem the closed-loop exit probability; ``total`` is their union bound."""
+
+    per_subsystem: dict[str, float]
+    adversary: str
+    inputs: str  # "policies:<dir>" or "fixed input"
+    assume: str  # "state sets" or "the policies' safe cells" (what B_j the adversary assumes; "—" for full)
+    backends: dict[str, str]
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def total(self) -> float:
+        return min(1.0, float(sum(self.per_subsystem.values())))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"total": self.total, "per_subsystem": dict(self.per_subsystem), "adversary": self.adversary,
+                "inputs": self.inputs, "assume": self.assume, "backends": sorted(set(self.backends.values())),
+                "notes": list(self.notes)}
+
+
+def policy_arrays(lifted: LiftedNetwork, T: int, policies: PolicySet | None,
+                  fixed: Any) -> dict[str, np.ndarray]:
+    """Per subsystem the input index per step and state, shape (T, n_x), from policies or a fixed ν̂."""
+    out: dict[str, np.ndarray] = {}
+    for a in lifted.subsystems:
+        nx = a.state_grid.size
+        if policies is None:
+            out[a.name] = np.full((T, nx), fixed_index(a, fixed), dtype=np.int64)
+            continue
+        p = policies.policy.get(a.name)
+        if p is None:
+            if a.m:
+                raise UsageError(f"no policy for subsystem {a.name!r} in {policies.path}", "policies")
+            out[a.name] = np.zeros((T, nx), dtype=np.int64)
+            continue
+        p = np.asarray(p)
+        if p.ndim != 2 or p.shape[1] != nx or p.shape[0] < T:
+            raise UsageError(f"{a.name}: the policy has shape {p.shape}; the bound needs (≥ {T}, {nx}) "
+                             "(synthesize with at least this horizon)", "policies")
+        out[a.name] = p[:T].astype(np.int64)
+    return out
+
+
+def fixed_index(a: AuxSubsystem, value: Any) -> int:
+    """Index of the representative input equal to ``value`` (one number: every component)."""
+    inputs = np.asarray(a.inputs, dtype=float).reshape(a.inputs.shape[0], a.m)
+    if a.m == 0:
+        return 0
+    v = np.broadcast_to(np.asarray(value, dtype=float).reshape(-1), (a.m,))
+    hit = np.flatnonzero(np.all(np.isclose(inputs, v[None, :], rtol=0, atol=1e-12), axis=1))
+    if not hit.size:
+        raise UsageError(f"{a.name}: ν̂ = {v.tolist()} is not a representative input (expected one of "
+                         f"{inputs[:6].tolist()}{' …' if inputs.shape[0] > 6 else ''})", "input")
+    return int(hit[0])
+
+
+def _assumed_cells(lifted: LiftedNetwork, policies: PolicySet | None) -> dict[str, np.ndarray] | None:
+    """The policies' safe cells (from the manifest's ``safe_abstract``), or None when not recorded."""
+    if policies is None:
+        return None
+    out = {}
+    for a in lifted.subsystems:
+        e = policies.manifest.get("subsystems", {}).get(a.name, {})
+        box = e.get("safe_abstract")
+        if box is None:
+            return None
+        out[a.name] = safe_cells(a.state_grid, np.array([[float(lo), float(hi)] for lo, hi in box], dtype=float))
+    return out
+
+
+def closed_loop_exit_mass(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells: list[int], horizon: int, *,
+                          policies: PolicySet | None = None, fixed: Any = None,
+                          adversary: str = "safe") -> ClosedLoopExit:
+    """The closed-loop exit mass (module docstring); with ``"safe"`` the smaller of the two assumptions."""
+    if adversary not in ADVERSARIES:
+        raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
+    if (policies is None) == (fixed is None):
+        raise UsageError("give either policies or a fixed input ν̂ for the closed-loop exit mass", "policies")
+    T = int(horizon)
+    pols = policy_arrays(lifted, T, policies, fixed)
+    src = f"policies:{policies.path}" if policies is not None else f"fixed input {fixed!r}"
+    every = {a.name: np.ones(a.state_grid.size, dtype=bool) for a in lifted.subsystems}
+    if adversary == "full":
+        per, be = _per_subsystem(lifted, mdps, cells, T, pols, every, None)
+        return ClosedLoopExit(per, adversary, src, "—", be)
+    options = [("state sets", every)]
+    pc = _assumed_cells(lifted, policies)
+    if pc is not None:
+        options.append(("the policies' safe cells", pc))
+    best: ClosedLoopExit | None = None
+    for label, keep in options:
+        per, be = _per_subsystem(lifted, mdps, cells, T, pols, keep, safe_internal_boxes(lifted, keep))
+        cand = ClosedLoopExit(per, adversary, src, label, be)
+        if best is None or cand.total < best.total:
+            best = cand
+    assert best is not None
+    return best
+
+
+def _per_subsystem(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells: list[int], T: int,
+                   pols: dict[str, np.ndarray], keep: dict[str, np.ndarray],
+                   wboxes: dict[str, np.ndarray] | None) -> tuple[dict[str, float], dict[str, str]]:
+    """e_i(x̂_i(0)) per subsystem; identical (MDP, policy, mask, B_i) share one programme."""
+    cache: dict[tuple[int, bytes, bytes, bytes], tuple[np.ndarray, str]] = {}
+    per: dict[str, float] = {}
+    backends: dict[str, str] = {}
+    for a, cell in zip(lifted.subsystems, cells):
+        mdp = mdps[a.name]
+        wm = None if wboxes is None else internal_mask(a, wboxes[a.name])
+        pol, K = pols[a.name], keep[a.name]
+        key = (id(getattr(mdp, "_backend", mdp)), pol.tobytes(), b"" if wm is None else np.packbits(wm).tobytes(), np.packbits(K).tobytes())
+        if key not in cache:
+            red, kind = reducer(mdp, wm)
+            cache[key] = (closed_loop_exit(red, a.state_grid.size, pol, T, K)[0], kind)
+        e, backends[a.name] = cache[key]
+        per[a.name] = 1.0 if cell < 0 else float(e[cell])
+    return per, backends
