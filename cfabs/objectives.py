@@ -10,13 +10,30 @@ concrete guarantee (``docs/derivations.md`` §12–13).
 
 from __future__ import annotations
 
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
 import numpy as np
 
-from .dp import DEFAULT_BLOCK_BYTES, DEFAULT_CACHE_BYTES, MDP, Reduce, stream_reducer
-from .errors import AbstractionError
+from .dp import (
+    DEFAULT_BLOCK_BYTES,
+    DEFAULT_CACHE_BYTES,
+    MDP,
+    Reduce,
+    min_exit_dp,
+    reach_avoid_dp,
+    reach_avoid_inf,
+    safety_dp,
+    stream_reducer,
+)
+from .errors import AbstractionError, UsageError
 from .grid import BoxGrid
 from .lattice_dp import _index, from_mdp, reduced_q
+from .lattice_dp import safety_dp as lattice_safety_dp
+from .lift import AuxSubsystem
 from .safety import safe_cells, shrink_box
+from .store.policies import _json_box
 
 OBJECTIVES = ("safety", "min-exit", "reach-avoid")
 
@@ -57,3 +74,78 @@ def box_cells(grid: BoxGrid, boxes: list[np.ndarray], grow: float) -> np.ndarray
     for b in boxes:
         mask |= safe_cells(grid, shrink_box(b, -grow))
     return mask
+
+
+@dataclass(frozen=True)
+class Objective:
+    """What ``synthesize`` optimises per subsystem (boxes already parsed per subsystem name).
+
+    ``kind``: "safety" (max-min P(stay in the safe cells)), "min-exit" (min-max P(reach the sink or leave the
+    keep cells), stored as 1 − that), "reach-avoid" (max-min P(reach the target before the avoid cells and the
+    sink)). ``infinite``: reach-avoid by interval iteration to ``tolerance``.
+    """
+
+    kind: str = "safety"
+    reach: dict[str, np.ndarray] | None = None
+    avoid: tuple[dict[str, np.ndarray], ...] = ()
+    infinite: bool = False
+    tolerance: float = 1e-6
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "horizon": "inf" if self.infinite else "finite",
+                "tolerance": self.tolerance if self.infinite else None,
+                "reach": None if self.reach is None else {k: _json_box(v) for k, v in self.reach.items()},
+                "avoid": [{k: _json_box(v) for k, v in d.items()} for d in self.avoid]}
+
+
+@dataclass(frozen=True)
+class Solved:
+    """One programme's result: policy (T, n_x), success value (T + 1, n_x), backend, and for ∞ the upper bound."""
+
+    policy: np.ndarray
+    value: np.ndarray
+    backend: str
+    upper: np.ndarray | None = None
+
+
+def reach_avoid_cells(a: AuxSubsystem, obj: Objective, eps: float,
+                      safe_box: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """(target, avoid) cells: reach boxes shrunk by ε; avoid boxes enlarged by ε, and cells outside the shrunk safe box."""
+    grid = a.state_grid
+    if obj.reach is None:
+        raise UsageError("reach-avoid needs a target: pass --reach BOX", "reach")
+    target = box_cells(grid, [obj.reach[a.name]], -eps)
+    avoid = box_cells(grid, [d[a.name] for d in obj.avoid], eps)
+    if safe_box is not None:
+        avoid |= ~safe_cells(grid, shrink_box(safe_box, eps))
+    if not target.any():
+        raise UsageError(f"no cell centre of {a.name!r} lies in its reach box {obj.reach[a.name].tolist()} shrunk by "
+                         f"ε = {eps:g}; enlarge it, refine grid.state or pass a smaller epsilon", "reach")
+    return target, avoid
+
+
+def solve(mdp: MDP, obj: Objective, keep: np.ndarray, target: np.ndarray | None, avoid: np.ndarray | None,
+          w_mask: np.ndarray | None, T: int, *, max_bytes: int = DEFAULT_BLOCK_BYTES,
+          cache_bytes: int = DEFAULT_CACHE_BYTES, progress: Callable[[int], None] | None = None) -> Solved:
+    """Run the objective's programme on one MDP (implicit lattice DP where it applies, else streamed rows)."""
+    nx = int(mdp.shape[0])
+    if obj.kind == "safety":
+        try:
+            plan, lat = from_mdp(mdp)
+        except AbstractionError:
+            pol, val = safety_dp(mdp, keep, T, internal_mask=w_mask, max_bytes=max_bytes, cache_bytes=cache_bytes,
+                                 progress=progress)
+            return Solved(pol, val, "streamed")
+        pol, val = lattice_safety_dp(plan, lat, keep, T, internal_mask=w_mask, progress=progress)
+        return Solved(pol, val, "lattice")
+    red, backend = reducer(mdp, w_mask, max_bytes=max_bytes, cache_bytes=cache_bytes)
+    if obj.kind == "min-exit":
+        pol, E = min_exit_dp(red, nx, T, keep, progress)
+        return Solved(pol, 1.0 - E, backend)
+    if obj.kind != "reach-avoid" or target is None or avoid is None:
+        raise UsageError(f"objective must be one of {', '.join(OBJECTIVES)}, found {obj.kind!r}", "objective")
+    if T > 0:
+        pol, val = reach_avoid_dp(red, target, avoid, T, progress)
+        return Solved(pol, val, backend)
+    pol, val, up = reach_avoid_inf(red, target, avoid, obj.tolerance, progress=progress)
+    return Solved(pol, val, backend, up)

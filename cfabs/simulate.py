@@ -19,7 +19,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.stats import beta as beta_dist
 
-from .bound import bound
+from .bound import BoundReport, bound
 from .errors import CertificateError, InternalError, SpecError, UsageError
 from .grid import BoxGrid, InternalGrid
 from .lift import LiftedNetwork, lift
@@ -388,6 +388,8 @@ class SimulationReport:
     seconds: float
     batch_size: int
     notes: list[str] = field(default_factory=list)
+    closed_loop: bool = False  # combined_bound / exit_mass are the closed-loop ones (under the runs' ν̂)
+    open_loop_combined: float | None = None
 
     # -- counts ------------------------------------------------------------------
     @property
@@ -411,12 +413,12 @@ class SimulationReport:
         tb = self.theorem_bound
         return [
             EventCheck("violation", "sup_j ‖x(jM) − x̂(jM)‖ ≥ ε or sink", int(self.violated_runs.sum()), self.runs,
-                       self.combined_bound, "combined bound"),
+                       self.combined_bound, "closed-loop combined bound" if self.closed_loop else "combined bound"),
             EventCheck("distance", "sup_j ‖x(jM) − x̂(jM)‖ ≥ ε, abstraction on the unbounded lattice",
                        int(self.distance_exceeded.sum()),
                        self.runs, tb, "theorem bound (Eq_25)"),
             EventCheck("sink", "an abstract subsystem leaves its state set", int(self.sunk.sum()), self.runs,
-                       self.exit_mass, "exit mass"),
+                       self.exit_mass, "closed-loop exit mass" if self.closed_loop else "exit mass"),
         ]
 
     @property
@@ -467,6 +469,7 @@ class SimulationReport:
             "sink_frequency": s["frequency"], "sink_interval": s["interval"],
             "sink_by_subsystem": {k: c for k, c in self.sink_by_subsystem.items() if c},
             "theorem_bound": self.theorem_bound, "combined_bound": self.combined_bound, "exit_mass": self.exit_mass,
+            "closed_loop": self.closed_loop, "open_loop_combined_bound": self.open_loop_combined,
             "checks": checks, "verdict": self.verdict, "vacuous": self.vacuous,
             "guarantee_problem": self.guarantee_problem,
             "per_step": self.step_quantiles(),
@@ -582,16 +585,20 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
     inputs, mode = _choose_inputs(s, net, cp, T, policies, input, notes)
     x0 = np.asarray(s.initial_state, dtype=float)
     k0 = _initial_cells(s, net, cp, x0)
-    theorem = combined = exit_total = None
+    theorem = combined = exit_total = open_combined = None
     problem = None
+    closed = False
     if compute_bound:
         try:
-            b = bound(s, eps_, T, mdps=mdps)
+            b = _bound_for_runs(s, eps_, T, mdps, policies, input, mode, notes)
         except CertificateError as exc:
             problem = str(exc)
         else:
             theorem, combined = b.bound, b.combined_bound
             exit_total = None if b.exit is None else b.exit.total + T * b.exit.truncation_total
+            if getattr(b, "closed_loop", None) is not None and b.exit is not None:
+                closed, open_combined, combined = True, combined, b.closed_loop_combined
+                exit_total = b.closed_loop.total + T * b.exit.truncation_total
             notes += b.notes
     else:
         problem = "bound not computed"
@@ -623,7 +630,28 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
         sink_by_subsystem={nm: int(c) for nm, c in zip(cp.names, sink_subs)},
         samples_x=samples[0], samples_xh=samples[1], theorem_bound=theorem, combined_bound=combined,
         exit_mass=exit_total, guarantee_problem=problem, seconds=time.perf_counter() - t0, batch_size=bs, notes=notes,
+        closed_loop=closed, open_loop_combined=open_combined,
     )
+
+
+def _bound_for_runs(s: Spec, eps: float, T: int, mdps: Any, policies: Any, input: Any, mode: str,
+                    notes: list[str]) -> BoundReport:
+    """``cfabs bound`` for the runs: with MDPs, also the closed-loop exit mass under the runs' ν̂ (default adversary)."""
+    if mdps is None:
+        return bound(s, eps, T)
+    pol = policies if isinstance(policies, (str, Path)) else None
+    if policies is not None and pol is None:
+        notes.append("policies given as objects: the closed-loop exit mass needs a policies directory")
+        return bound(s, eps, T, mdps=mdps)
+    fixed = None if pol is not None else (0.0 if mode == "zero" else input)
+    if isinstance(fixed, Mapping):
+        notes.append("a per-subsystem fixed input: the closed-loop exit mass takes one ν̂ for every subsystem")
+        return bound(s, eps, T, mdps=mdps)
+    try:
+        return bound(s, eps, T, mdps=mdps, policies=pol, input=fixed)
+    except UsageError as exc:
+        notes.append(f"no closed-loop exit mass: {exc}")
+        return bound(s, eps, T, mdps=mdps)
 
 
 def _choose_inputs(s: Spec, net: LiftedNetwork, cp: _Coupled, T: int,

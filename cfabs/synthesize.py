@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,14 +20,15 @@ from typing import Any
 import numpy as np
 
 from .bound import bound
-from .dp import DEFAULT_BLOCK_BYTES, DEFAULT_CACHE_BYTES, MDP, safety_dp
+from .dp import DEFAULT_BLOCK_BYTES, DEFAULT_CACHE_BYTES, MDP
 from .errors import CertificateError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
+from .objectives import OBJECTIVES, Objective, reach_avoid_cells, solve
 from .safety import internal_mask, parse_safe, safe_cells, safe_internal_boxes, shrink_box
 from .spec import Spec, load_spec
 from .store import subsystem_key
 from .store.fit import open_mdps
-from .store.policies import POLICY_MANIFEST, _json_box, write_policy_dir
+from .store.policies import POLICY_MANIFEST, PolicySet, _json_box, write_policy_dir
 
 ADVERSARIES = ("safe", "full")
 ProgressFn = Callable[[int, int], None]
@@ -122,11 +123,23 @@ class Guarantee:
     theorem_bound: float
     combined_bound: float | None
     exit_mass: float | None
+    objective: str = "safety"  # "safety" (a safe box), "closeness" (min-exit, no box) or "reach-avoid"
+    closed_loop_exit: float | None = None
+    closed_loop_combined: float | None = None
 
     @property
     def lower(self) -> float:
-        """network lower bound − bound(Eq_25), clamped at 0."""
-        return max(0.0, self.network_value - self.theorem_bound)
+        """The concrete lower bound of the objective (``docs/derivations.md`` §9, §12, §13), clamped at 0.
+
+        safety: network value − bound(Eq_25); closeness: 1 − closed-loop combined bound;
+        reach-avoid: network value (union) − closed-loop combined bound (0 when it is not computed).
+        """
+        if self.objective == "safety":
+            return max(0.0, self.network_value - self.theorem_bound)
+        if self.closed_loop_combined is None:
+            return 0.0
+        base = 1.0 if self.objective == "closeness" else self.network_value
+        return max(0.0, base - self.closed_loop_combined)
 
     @property
     def lower_combined(self) -> float | None:
@@ -138,6 +151,8 @@ class Guarantee:
         return self.lower <= 0.0
 
     def derivation(self) -> list[str]:
+        if self.objective != "safety":
+            return self._derivation_closed_loop()
         lines = [
             f"A = every abstract subsystem stays in its safe box shrunk by ε = {self.epsilon:g} at j = 0..{self.horizon}",
             f"P(A) ≥ {self.network_value:.6g} ({self.network_rule} of the per-subsystem worst-case values)",
@@ -148,13 +163,33 @@ class Guarantee:
         if self.combined_bound is not None:
             lines.append(f"(with the combined bound of `cfabs bound`, {self.combined_bound:.6g} = theorem + exit mass "
                          f"{self.exit_mass:.3g}: ≥ {self.lower_combined:.6g}; the exit mass is already inside P(A))")
+        if self.closed_loop_combined is not None:
+            lines.append(f"closeness under these policies: P(‖x − x̂‖ < ε at every jM and no sink) ≥ 1 − "
+                         f"{self.closed_loop_combined:.6g} (theorem + closed-loop exit mass {self.closed_loop_exit:.3g} + row error)")
         return lines
+
+    def _derivation_closed_loop(self) -> list[str]:
+        cl = self.closed_loop_combined
+        if cl is None:
+            return ["no concrete guarantee: the closed-loop combined bound could not be computed"]
+        head = [f"closed-loop exit mass under these policies ≤ {self.closed_loop_exit:.6g}; closed-loop combined "
+                f"bound (theorem {self.theorem_bound:.6g} + exit mass + row error) = {cl:.6g}"]
+        if self.objective == "closeness":
+            return head + [f"P(‖x(jM) − x̂(jM)‖ < ε for j ≤ {self.horizon} and no abstract sink) ≥ 1 − {cl:.6g} = "
+                           f"{self.lower:.6g}"]
+        return head + [
+            f"A = every abstract subsystem reaches its target (shrunk by ε = {self.epsilon:g}) before its avoid set "
+            f"(enlarged by ε) within {self.horizon} steps; P(A ∩ no sink) ≥ {self.network_value:.6g} (union bound)",
+            "on A ∩ {no sink} ∩ {‖x − x̂‖ < ε at every jM} the concrete network reaches and avoids at the times jM",
+            f"P(concrete reach-avoid) ≥ {self.network_value:.6g} − {cl:.6g} = {self.lower:.6g}"]
 
     def to_dict(self) -> dict[str, Any]:
         return {"epsilon": self.epsilon, "horizon": self.horizon, "network_value": self.network_value,
                 "network_rule": self.network_rule, "theorem_bound": self.theorem_bound,
                 "combined_bound": self.combined_bound, "exit_mass": self.exit_mass, "lower": self.lower,
-                "lower_combined": self.lower_combined, "vacuous": self.vacuous, "derivation": self.derivation()}
+                "lower_combined": self.lower_combined, "vacuous": self.vacuous, "derivation": self.derivation(),
+                "objective": self.objective, "closed_loop_exit": self.closed_loop_exit,
+                "closed_loop_combined": self.closed_loop_combined}
 
 
 @dataclass
@@ -178,6 +213,8 @@ class SynthesisResult:
     mdp_manifest_hash: str | None = None
     mdp_source: str = "given"
     seconds: float = 0.0
+    objective: Objective = field(default_factory=Objective)
+    infinite: dict[str, Any] | None = None  # --horizon inf: iterations, tolerance, gap, upper values
 
     def group_of(self, name: str) -> PolicyGroup:
         return self.groups[self.subsystems[name].group]
@@ -203,6 +240,8 @@ class SynthesisResult:
             "horizon": int(self.horizon),
             "epsilon": float(self.epsilon),
             "adversary": self.adversary,
+            "objective": self.objective.to_dict(),
+            "infinite_horizon": self.infinite,
             "safe": {k: _json_box(v) for k, v in self.safe.items()},
             "network": {"value": self.network_value, "rule": self.network_rule, "union_value": self.union_value,
                         "noise_independent": self.noise_independent},
@@ -254,79 +293,125 @@ def _initial_cell(lifted: LiftedNetwork, a: AuxSubsystem, x0: np.ndarray) -> int
     return int(a.state_grid.index_of(xi)[0])
 
 
-def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], safe: Any, *,
-               horizon: int | None = None, epsilon: float | None = None, adversary: str = "full",
+def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], safe: Any = None, *,
+               horizon: int | str | None = None, epsilon: float | None = None, adversary: str = "full",
                guarantee: bool = True, max_bytes: int = DEFAULT_BLOCK_BYTES, cache_bytes: int = DEFAULT_CACHE_BYTES,
-               progress: ProgressFn | None = None) -> SynthesisResult:
-    """Decentralised safety synthesis on every subsystem's finite MDP (section "Compositional Controller Synthesis").
+               progress: ProgressFn | None = None, objective: str = "safety", reach: Any = None,
+               avoid: Sequence[Any] = (), tolerance: float = 1e-6) -> SynthesisResult:
+    """Decentralised synthesis on every subsystem's finite MDP (section "Compositional Controller Synthesis").
 
     Parameters
     ----------
     spec : Spec or path
     mdps : path or mapping
-        A directory of ``cfabs abstract`` (any format; streamed from disk) or a mapping
-        name -> MDP (e.g. :func:`cfabs.store.build_abstraction`).
-    safe : str, path, sequence or mapping
-        See :func:`cfabs.safety.parse_safe`.
-    horizon : int, optional
-        T in M-steps (default: the spec's ``horizon``).
+        A directory of ``cfabs abstract`` (any format; streamed from disk; lattice MDPs by the implicit DP)
+        or a mapping name -> MDP (e.g. :func:`cfabs.store.build_abstraction`).
+    safe : str, path, sequence or mapping, optional
+        See :func:`cfabs.safety.parse_safe` (required for ``"safety"``; for ``"min-exit"`` the box to keep,
+        default the state set; for ``"reach-avoid"`` cells outside it are avoided).
+    horizon : int or "inf", optional
+        T in M-steps (default: the spec's ``horizon``); "inf" (reach-avoid only): interval iteration to
+        ``tolerance`` (:func:`cfabs.dp.reach_avoid_inf`).
     epsilon : float, optional
-        Shrink of the safe boxes and ε of ``Thm_1a`` (default: the spec's ``epsilon``); 0 synthesises on the
-        safe boxes themselves and gives no concrete guarantee.
+        Shrink of safe and reach boxes, growth of avoid boxes, and ε of ``Thm_1a`` (default: the spec's);
+        0 gives no concrete guarantee.
     adversary : {"safe", "full"}
-        The internal inputs the adversary may choose: ``"full"`` (default) every point of W̃_i's
-        grid (the paper's FAUST² set-up), ``"safe"`` those generated by neighbours in their safe
-        cells (their safety guarantee, which is all the network bound needs: tighter, still valid).
+        ``"full"`` (default) every point of W̃_i's grid, ``"safe"`` those generated by neighbours in their
+        safe cells (not for reach-avoid: a neighbour that has reached its target may leave its box).
+    objective : {"safety", "min-exit", "reach-avoid"}
+        ``reach`` given implies "reach-avoid".
+    reach, avoid : box, and a sequence of boxes (parsed as ``safe``)
     guarantee : bool
-        Compute the concrete guarantee (runs ``cfabs bound``: LMI checks and the exit-mass programme).
+        Compute the concrete guarantee (``cfabs bound``, with the closed-loop exit mass of the policies).
     progress : callable(done_steps, total_steps), optional
 
     Raises
     ------
     InputError
-        Bad safe boxes or options (``UsageError``), MDPs of another spec (``DataError``).
+        Bad boxes or options (``UsageError``), MDPs of another spec (``DataError``).
     """
     t0 = time.perf_counter()
     spec = spec if isinstance(spec, Spec) else load_spec(spec)
     lifted = lift(spec)
-    T = spec.horizon if horizon is None else int(horizon)
-    if T < 1:
-        raise UsageError(f"the horizon must be at least 1, found {T}", "horizon")
+    obj, T = _objective(lifted, spec, objective, horizon, safe, reach, avoid, tolerance, adversary)
     eps = spec.epsilon if epsilon is None else float(epsilon)
     if not (eps >= 0 and math.isfinite(eps)):
         raise UsageError(f"epsilon must be finite and ≥ 0, found {eps}", "epsilon")
-    if adversary not in ADVERSARIES:
-        raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
-    boxes = parse_safe(safe, lifted)
+    boxes = parse_safe(safe, lifted) if safe not in (None, "") else None
     fitted = open_mdps(mdps, lifted.subsystems, spec, lifted.M, same_spec=True)
     notes: list[str] = []
-    masks, shrunk = _safe_masks(lifted, boxes, eps)
-    keyed, wmasks = _policy_classes(lifted, boxes, masks, adversary)
-    notes += _outside_note(lifted, boxes)
-    groups, subs = _solve(lifted, fitted.mdps, keyed, wmasks, masks, shrunk, boxes, T, max_bytes, cache_bytes,
-                          progress, notes)
+    if boxes is None:
+        boxes = {a.name: np.array(a.state_set, dtype=float) for a in lifted.subsystems}
+        masks = {a.name: np.ones(a.state_grid.size, dtype=bool) for a in lifted.subsystems}
+        shrunk = dict(boxes)
+    else:
+        masks, shrunk = _safe_masks(lifted, boxes, eps)
+        notes += _outside_note(lifted, boxes)
+    keyed, wmasks = _policy_classes(lifted, boxes, masks, adversary, obj)
+    groups, subs, T, inf = _solve(lifted, fitted.mdps, keyed, wmasks, masks, shrunk, boxes, T, max_bytes, cache_bytes,
+                                  progress, notes, obj, eps, safe not in (None, ""))
     vals = np.array([r.initial_value for r in subs.values()])
     union = float(max(0.0, 1.0 - np.sum(1.0 - vals)))
     indep = noise_independent(lifted)
-    if indep:
+    if indep and obj.kind != "reach-avoid":
         net_value, rule = float(np.prod(vals)), "product"
     else:
         net_value, rule = union, "union bound"
-        notes.append("the aggregated noises of different subsystems are correlated (M > 1 mixes them), so the network "
-                     "value is the union bound 1 − Σ(1 − V_i), not the product")
+        if obj.kind != "reach-avoid":
+            notes.append("the aggregated noises of different subsystems are correlated (M > 1 mixes them), so the "
+                         "network value is the union bound 1 − Σ(1 − V_i), not the product")
     c = max(g.error_correction for g in groups)
     if c > 1e-12:
         notes.append(f"values lowered by T·(n_x+1)·e ≤ {c:.3g} for the MDPs' per-entry error bound e")
-    guar = None
+    res = SynthesisResult(spec=spec, lifted=lifted, horizon=T, epsilon=eps, adversary=adversary, safe=boxes,
+                          groups=groups, subsystems=subs, network_value=net_value, network_rule=rule, union_value=union,
+                          noise_independent=indep, guarantee=None, notes=notes,
+                          mdp_manifest_hash=fitted.manifest_sha256, mdp_source=fitted.source,
+                          objective=obj, infinite=inf)
     if guarantee and eps > 0:
-        guar = _guarantee(spec, lifted, fitted.mdps, eps, T, net_value, rule, notes)
+        kind = "safety" if obj.kind == "safety" or (obj.kind == "min-exit" and safe not in (None, "")) else (
+            "closeness" if obj.kind == "min-exit" else "reach-avoid")
+        res.guarantee = _guarantee(spec, lifted, fitted.mdps, eps, T, net_value, rule, notes, res, kind)
     elif guarantee:
-        notes.append("no concrete guarantee with ε = 0 (the safe boxes were not shrunk)")
-    return SynthesisResult(spec=spec, lifted=lifted, horizon=T, epsilon=eps, adversary=adversary, safe=boxes,
-                           groups=groups, subsystems=subs, network_value=net_value, network_rule=rule, union_value=union,
-                           noise_independent=indep, guarantee=guar, notes=notes,
-                           mdp_manifest_hash=fitted.manifest_sha256, mdp_source=fitted.source,
-                           seconds=time.perf_counter() - t0)
+        notes.append("no concrete guarantee with ε = 0 (the boxes were not shrunk)")
+    res.seconds = time.perf_counter() - t0
+    return res
+
+
+def _objective(lifted: LiftedNetwork, spec: Spec, objective: str, horizon: int | str | None, safe: Any, reach: Any,
+               avoid: Sequence[Any], tolerance: float, adversary: str) -> tuple[Objective, int]:
+    """The parsed objective and T (0 for an infinite horizon)."""
+    kind = "reach-avoid" if reach is not None and objective == "safety" else objective
+    if kind not in OBJECTIVES:
+        raise UsageError(f"objective must be one of {', '.join(OBJECTIVES)}, found {objective!r}", "objective")
+    if adversary not in ADVERSARIES:
+        raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
+    if kind == "safety" and safe in (None, ""):
+        raise UsageError("safety synthesis needs a safe box, e.g. --safe \"[-2,1.5]\"", "safe")
+    if kind == "reach-avoid" and reach is None:
+        raise UsageError("reach-avoid needs a target box: --reach BOX", "reach")
+    if kind != "reach-avoid" and (reach is not None or list(avoid)):
+        raise UsageError(f"--reach/--avoid belong to reach-avoid, not to the {kind} objective", "reach")
+    if kind == "reach-avoid" and adversary == "safe":
+        raise UsageError("reach-avoid needs --adversary full: a neighbour that has reached its target is not kept in "
+                         "a box, so the 'safe' assumption about its internal inputs does not hold", "adversary")
+    infinite = isinstance(horizon, str) and horizon.strip().lower() in ("inf", "infinity")
+    if infinite and kind != "reach-avoid":
+        raise UsageError(f"--horizon inf applies to reach-avoid only: with Gaussian noise every state reaches the sink "
+                         f"with positive probability, so the infinite-horizon {kind} value is trivial; give a finite "
+                         "horizon", "horizon")
+    if infinite:
+        T = 0
+    else:
+        try:
+            T = spec.horizon if horizon is None else int(horizon)
+        except ValueError:
+            raise UsageError(f"the horizon must be an integer or inf, found {horizon!r}", "horizon") from None
+        if T < 1:
+            raise UsageError(f"the horizon must be at least 1, found {T}", "horizon")
+    obj = Objective(kind=kind, reach=None if reach is None else parse_safe(reach, lifted),
+                    avoid=tuple(parse_safe(b, lifted) for b in avoid), infinite=infinite, tolerance=float(tolerance))
+    return obj, T
 
 
 def _safe_masks(lifted: LiftedNetwork, boxes: dict[str, np.ndarray],
@@ -354,15 +439,18 @@ PolicyClassKey = tuple[str, bytes, bytes | None]
 
 
 def _policy_classes(lifted: LiftedNetwork, boxes: dict[str, np.ndarray], masks: dict[str, np.ndarray],
-                    adversary: str) -> tuple[dict[PolicyClassKey, list[AuxSubsystem]], dict[str, np.ndarray | None]]:
-    """Identical subsystems with the same safe box and adversary share one programme (and one file)."""
+                    adversary: str, obj: Objective | None = None,
+                    ) -> tuple[dict[PolicyClassKey, list[AuxSubsystem]], dict[str, np.ndarray | None]]:
+    """Identical subsystems with the same boxes and adversary share one programme (and one file)."""
     wboxes = safe_internal_boxes(lifted, masks) if adversary == "safe" else None
     keyed: dict[PolicyClassKey, list[AuxSubsystem]] = {}
     wmasks: dict[str, np.ndarray | None] = {}
     for a in lifted.subsystems:
         wm = None if wboxes is None else internal_mask(a, wboxes[a.name])
         wmasks[a.name] = wm
-        k = (subsystem_key(a), boxes[a.name].tobytes(), None if wm is None else np.packbits(wm).tobytes())
+        extra = b"" if obj is None or obj.reach is None else obj.reach[a.name].tobytes()
+        extra += b"".join(d[a.name].tobytes() for d in (obj.avoid if obj is not None else ()))
+        k = (subsystem_key(a), boxes[a.name].tobytes() + extra, None if wm is None else np.packbits(wm).tobytes())
         keyed.setdefault(k, []).append(a)
     return keyed, wmasks
 
@@ -380,13 +468,30 @@ def _outside_note(lifted: LiftedNetwork, boxes: dict[str, np.ndarray]) -> list[s
 def _solve(lifted: LiftedNetwork, ab: Mapping[str, MDP], keyed: dict[PolicyClassKey, list[AuxSubsystem]],
            wmasks: dict[str, np.ndarray | None], masks: dict[str, np.ndarray], shrunk: dict[str, np.ndarray],
            boxes: dict[str, np.ndarray], T: int, max_bytes: int, cache_bytes: int, progress: ProgressFn | None,
-           notes: list[str]) -> tuple[list[PolicyGroup], dict[str, SubsystemResult]]:
-    """One safety programme per policy class; the per-subsystem initial values (error-corrected)."""
+           notes: list[str], obj: Objective, eps: float, has_safe: bool,
+           ) -> tuple[list[PolicyGroup], dict[str, SubsystemResult], int, dict[str, Any] | None]:
+    """One programme per policy class; the per-subsystem initial values (error-corrected); T; ∞-horizon facts."""
+    classes = list(keyed.values())
+    cells: dict[str, tuple[np.ndarray | None, np.ndarray | None]] = {}
+    for members in classes:
+        a = members[0]
+        cells[a.name] = (reach_avoid_cells(a, obj, eps, boxes[a.name] if has_safe else None)
+                         if obj.kind == "reach-avoid" else (None, None))
+    inf = None
+    uppers: dict[str, np.ndarray] = {}
+    if T == 0:  # interval iteration per class, then every class on the largest iteration count
+        runs = [solve(ab[m[0].name], obj, masks[m[0].name], cells[m[0].name][0], cells[m[0].name][1],
+                      wmasks[m[0].name], 0, max_bytes=max_bytes, cache_bytes=cache_bytes) for m in classes]
+        T = max(r.policy.shape[0] for r in runs)
+        uppers = {m[0].name: np.asarray(r.upper) for m, r in zip(classes, runs)}
+        inf = {"tolerance": obj.tolerance, "iterations": T, "method": "interval iteration (lower B^k(1_R), upper "
+               "B^k(1_not_avoid)); the stored policy is the T-step policy, its value is a lower bound for ever"}
     total = T * len(keyed)
     if progress is not None:
         progress(0, total)
     groups: list[PolicyGroup] = []
     subs: dict[str, SubsystemResult] = {}
+    gaps: list[float] = []
     x0 = lifted.spec.initial_state
     for gi, ((key, _, _), members) in enumerate(keyed.items()):
         a = members[0]
@@ -397,13 +502,16 @@ def _solve(lifted: LiftedNetwork, ab: Mapping[str, MDP], keyed: dict[PolicyClass
                 progress(base + k, total)
 
         wm = wmasks[a.name]
-        policy, value = safety_dp(mdp, masks[a.name], T, internal_mask=wm, max_bytes=max_bytes,
-                                  cache_bytes=cache_bytes, progress=step)
+        target, avoid = cells[a.name]
+        r = solve(mdp, obj, masks[a.name], target, avoid, wm, T, max_bytes=max_bytes, cache_bytes=cache_bytes,
+                  progress=step)
+        policy, value = r.policy, r.value
+        safe_mask = masks[a.name] if avoid is None else ~avoid
         corrs = {m.name: _error_correction(ab[m.name], T) for m in members}
         groups.append(PolicyGroup(
             key=key, members=[m.name for m in members], file=f"{gi:03d}-{_safe_name(a.name)}.npz", policy=policy,
             value=value, inputs=np.asarray(a.inputs, dtype=float).reshape(a.inputs.shape[0], a.m),
-            states=a.state_grid.centres(), safe=boxes[a.name], safe_abstract=shrunk[a.name], safe_mask=masks[a.name],
+            states=a.state_grid.centres(), safe=boxes[a.name], safe_abstract=shrunk[a.name], safe_mask=safe_mask,
             shape=mdp.shape, internal_mask=np.ones(mdp.shape[1], dtype=bool) if wm is None else wm,
             error_correction=max(corrs.values()), truncation=float(mdp.truncation)))
         for m in members:
@@ -411,26 +519,43 @@ def _solve(lifted: LiftedNetwork, ab: Mapping[str, MDP], keyed: dict[PolicyClass
             v = 0.0 if cell < 0 else float(value[0, cell])
             if cell < 0:
                 notes.append(f"{m.name}: the initial state lies outside the state set; its value is 0")
+            elif inf is not None:
+                gaps.append(float(uppers[a.name][cell]) - v)
             subs[m.name] = SubsystemResult(name=m.name, group=gi, initial_cell=cell,
                                            initial_value=max(0.0, v - corrs[m.name]))
-    return groups, {a.name: subs[a.name] for a in lifted.subsystems}
+    if inf is not None:
+        inf["gap_at_initial_cells"] = max(gaps, default=0.0)
+        inf["upper"] = {n: float(uppers[groups[r.group].members[0]][r.initial_cell]) if r.initial_cell >= 0 else 0.0
+                        for n, r in subs.items()}
+    return groups, {a.name: subs[a.name] for a in lifted.subsystems}, T, inf
 
 
 def _guarantee(spec: Spec, lifted: LiftedNetwork, ab: Mapping[str, MDP], eps: float, T: int, net_value: float,
-               rule: str, notes: list[str]) -> Guarantee | None:
-    """P(concrete network safe) ≥ network value − bound(Eq_25), or None (with a note) when no bound holds."""
+               rule: str, notes: list[str], res: SynthesisResult, kind: str) -> Guarantee | None:
+    """The concrete guarantee of the objective (``kind``), with the closed-loop exit mass of the new policies.
+
+    None (with a note) when no bound holds.
+    """
+    ps = PolicySet(path=Path("<synthesized>"), manifest=res.manifest(),
+                   policy={n: res.group_of(n).policy for n in res.subsystems},
+                   inputs={n: res.group_of(n).inputs for n in res.subsystems},
+                   value={n: res.group_of(n).value for n in res.subsystems})
     try:
-        b = bound(spec, eps, T, mdps={a.name: ab[a.name] for a in lifted.subsystems})
+        b = bound(spec, eps, T, mdps={a.name: ab[a.name] for a in lifted.subsystems}, policies=ps,
+                  adversary="full" if kind == "reach-avoid" else res.adversary)
     except (CertificateError, SpecError) as exc:
         lines = [ln.strip() for ln in str(exc).splitlines() if ln.strip()]
         notes.append("no concrete guarantee: " + "; ".join(lines[:6]) + (" …" if len(lines) > 6 else ""))
         return None
+    cl = b.closed_loop
     guar = Guarantee(epsilon=eps, horizon=T, network_value=net_value, network_rule=rule,
                      theorem_bound=b.bound, combined_bound=b.combined_bound,
-                     exit_mass=None if b.exit is None else b.exit.total)
+                     exit_mass=None if b.exit is None else b.exit.total, objective=kind,
+                     closed_loop_exit=None if cl is None else cl.total, closed_loop_combined=b.closed_loop_combined)
     if guar.vacuous:
-        notes.append(f"the concrete guarantee is vacuous: bound(Eq_25) = {b.bound:.3g} ≥ network value "
-                     f"{net_value:.3g}; refine the grids or increase ε (see `cfabs bound --sweep`)")
+        notes.append(f"the concrete guarantee is vacuous: bound(Eq_25) = {b.bound:.3g}"
+                     + ("" if b.closed_loop_combined is None else f", closed-loop combined {b.closed_loop_combined:.3g}")
+                     + f" against network value {net_value:.3g}; refine the grids or increase ε (`cfabs bound --sweep`)")
     return guar
 
 

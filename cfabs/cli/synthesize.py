@@ -25,7 +25,8 @@ def run(
     mdps: Annotated[Path, typer.Option("--mdps", help="MDP directory from `cfabs abstract` (any format).")] = Path("mdps"),
     safe: Annotated[str, typer.Option("--safe", help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
                                                      "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")] = "",
-    horizon: Annotated[int | None, typer.Option("--horizon", min=1, help="T in M-steps (default: the spec's).")] = None,
+    horizon: Annotated[str | None, typer.Option("--horizon", help="T in M-steps (default: the spec's), or inf "
+                                                "(reach-avoid: interval iteration to --tolerance).")] = None,
     epsilon: Annotated[float | None, typer.Option("--epsilon", "--eps", min=0.0,
                                                   help="Shrink the safe boxes by ε, the ε of Thm_1a (default: the spec's; "
                                                        "0: no shrink, no concrete guarantee).")] = None,
@@ -40,6 +41,12 @@ def run(
     max_memory: Annotated[str | None, typer.Option("--max-memory", help="Hold an MDP in memory when its dense array fits "
                                                                         "this (default 512M); otherwise stream it from disk.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
+    objective: Annotated[str, typer.Option("--objective", help="safety (default), min-exit (min P(sink or leave "
+                                           "--safe)) or reach-avoid (implied by --reach).")] = "safety",
+    reach: Annotated[str | None, typer.Option("--reach", help="Target box (reach-avoid), as --safe.")] = None,
+    avoid: Annotated[list[str] | None, typer.Option("--avoid", help="Box to avoid (repeatable), as --safe.")] = None,
+    tolerance: Annotated[float, typer.Option("--tolerance", min=0.0, help="--horizon inf: stop when upper − lower "
+                                             "≤ this at every state.")] = 1e-6,
 ) -> Outcome | None:
     """Safety controllers per subsystem by max-min dynamic programming on its MDP (convention 9).
 
@@ -50,7 +57,7 @@ def run(
     Exit 0 on success, 1 when the run fails (or --require-guarantee finds none),
     2 on invalid usage (bad --safe, MDPs of another spec), 130 when interrupted.
     """
-    if not safe:
+    if not safe and objective == "safety" and reach is None:
         raise typer.BadParameter("give the safe set, e.g. --safe \"[-2,1.5]\"", param_hint="--safe")
     if adversary not in ADVERSARIES:
         raise typer.BadParameter(f"expected one of {', '.join(ADVERSARIES)}, found {adversary!r}", param_hint="--adversary")
@@ -74,8 +81,9 @@ def run(
 
     t0 = time.perf_counter()
     try:
-        result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress)
+        result = synthesize(s, mdps, safe or None, horizon=horizon, epsilon=epsilon, adversary=adversary,
+                            guarantee=not no_guarantee, cache_bytes=cache, progress=on_progress, objective=objective,
+                            reach=reach, avoid=avoid or (), tolerance=tolerance)
     finally:
         progress.stop()
     result.write(out, force=force)
@@ -93,7 +101,7 @@ def run(
 
 def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> None:
     console = stdout_console()
-    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — safety synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
+    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.objective.kind} synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
                   f"ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
     t = Table(title_justify="left")
     for col in ("subsystems", "n_x·n_w·n_u", "safe", "shrunk by ε", "safe cells", "ŵ of adversary", "V_0(x̂(0))"):
@@ -110,10 +118,14 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
     console.print(f"  network lower bound P(every abstract subsystem safe) ≥ {fmt_num(r.network_value, 6)} "
                   f"({r.network_rule}{other})")
+    if r.infinite is not None:
+        console.print(f"  horizon inf: {r.infinite['iterations']} iterations, upper − lower ≤ {fmt_num(r.objective.tolerance)} "
+                      f"(at the initial cells {fmt_num(r.infinite['gap_at_initial_cells'], 3)}); values are lower bounds")
     g = r.guarantee
     if g is not None:
         style = "red" if g.vacuous else "green"
-        console.print(f"  [{style}]concrete network: P(safe at every jM, j ≤ {r.horizon}) ≥ {fmt_num(g.lower, 6)}[/{style}]")
+        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid"}[g.objective]
+        console.print(f"  [{style}]concrete network: P({what} at every jM, j ≤ {r.horizon}) ≥ {fmt_num(g.lower, 6)}[/{style}]")
         for line in g.derivation():
             console.print(f"    {line}")
     for n in r.notes:
