@@ -1,0 +1,97 @@
+"""Benchmark of the closed-loop guarantee (issue 12): abstract + synthesize + closed-loop bound (+ simulate).
+
+Usage::
+
+    .venv/bin/python bench/bench_closed_loop.py [--spec specs/traffic-ring-50.yaml] [--objective min-exit]
+        [--safe BOX] [--format lattice] [--runs 20000] [--out-dir /tmp]
+
+Runs the CLI in fresh processes, each timed: ``cfabs abstract --format F``, ``cfabs synthesize --objective O``
+(its guarantee runs ``cfabs bound`` with the new policies), ``cfabs bound --policies`` (open-loop and closed-loop
+exit mass side by side) and ``cfabs simulate --policies`` (the frequencies against the closed-loop bounds).
+Prints one JSON object with the timings, the figures and the machine (``lscpu``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+ROOT = Path(__file__).resolve().parents[1]
+CFABS = [str(Path(sys.executable).parent / "cfabs")]
+
+
+def _cpu() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return platform.processor() or "unknown"
+    fields = dict(line.split(":", 1) for line in out.splitlines() if ":" in line)
+    return f"{fields.get('Model name', '?').strip()}, {fields.get('CPU(s)', '?').strip()} CPU(s)"
+
+
+def _run(args: list[str], json_out: bool = True) -> tuple[float, Any]:
+    t0 = time.perf_counter()
+    p = subprocess.run(CFABS + args + (["--json"] if json_out else []), capture_output=True, text=True, cwd=ROOT)
+    dt = time.perf_counter() - t0
+    if p.returncode not in (0, 1):
+        raise SystemExit(f"{' '.join(args)} exited {p.returncode}:\n{p.stdout[-2000:]}\n{p.stderr[-2000:]}")
+    return dt, (json.loads(p.stdout) if json_out else p.stdout)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--spec", default="specs/traffic-ring-50.yaml")
+    ap.add_argument("--objective", default="min-exit")
+    ap.add_argument("--safe", default=None)
+    ap.add_argument("--adversary", default="full")
+    ap.add_argument("--format", default="lattice")
+    ap.add_argument("--runs", type=int, default=20_000)
+    ap.add_argument("--out-dir", default=None)
+    a = ap.parse_args()
+    work = Path(tempfile.mkdtemp(prefix="cfabs-bench-cl-", dir=a.out_dir))
+    try:
+        spec = str(ROOT / a.spec)
+        t_abs, _ = _run(["abstract", spec, "--out", str(work / "mdps"), "--format", a.format], json_out=False)
+        syn = ["synthesize", spec, "--mdps", str(work / "mdps"), "--objective", a.objective, "--out",
+               str(work / "pol"), "--adversary", a.adversary]
+        if a.safe:
+            syn += ["--safe", a.safe]
+        t_syn, s = _run(syn)
+        t_bnd, b = _run(["bound", spec, "--mdps", str(work / "mdps"), "--policies", str(work / "pol")])
+        t_sim, m = _run(["simulate", spec, "--mdps", str(work / "mdps"), "--policies", str(work / "pol"),
+                         "--runs", str(a.runs)]) if a.runs else (0.0, None)
+        g = s.get("guarantee") or {}
+        out = {
+            "spec": a.spec, "objective": a.objective, "format": a.format, "adversary": a.adversary,
+            "seconds": {"abstract": t_abs, "synthesize": t_syn, "bound_closed_loop": t_bnd,
+                        "abstract+synthesize+bound": t_abs + t_syn + t_bnd, "simulate": t_sim},
+            "network_value": s["network"]["value"], "guarantee_lower": g.get("lower"),
+            "guarantee_objective": g.get("objective"),
+            "theorem_bound": b["bound"], "theorem_probability": b["probability"],
+            "open_loop_exit_mass": b["exit_mass"], "open_loop_combined_bound": b["combined_bound"],
+            "closed_loop_exit_mass": b["closed_loop_exit_mass"], "closed_loop_assume": b["closed_loop"]["assume"],
+            "closed_loop_backends": b["closed_loop"]["backends"],
+            "closed_loop_combined_bound": b["closed_loop_combined_bound"],
+            "closed_loop_combined_probability": b["closed_loop_combined_probability"],
+            "simulate": None if m is None else {
+                "runs": m["runs"], "sink_frequency": m["sink_frequency"], "sink_interval": m["sink_interval"],
+                "violation_frequency": m["violation_frequency"], "violation_interval": m["violation_interval"],
+                "verdict": m["verdict"], "combined_bound": m["combined_bound"], "exit_mass": m["exit_mass"]},
+            "machine": {"cpu": _cpu(), "cores_available": len(os.sched_getaffinity(0)), "python": platform.python_version()},
+        }
+        print(json.dumps(out, indent=1))
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
