@@ -56,10 +56,15 @@ def main() -> None:
     ap.add_argument("--format", default="lattice")
     ap.add_argument("--runs", type=int, default=20_000)
     ap.add_argument("--out-dir", default=None)
+    ap.add_argument("--certify", action="store_true", help="Run `cfabs certify` first (specs without certificates).")
     a = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="cfabs-bench-cl-", dir=a.out_dir))
     try:
         spec = str(ROOT / a.spec)
+        t_cert = 0.0
+        if a.certify:
+            t_cert, _ = _run(["certify", spec, "--out", str(work / "certified.yaml")], json_out=False)
+            spec = str(work / "certified.yaml")
         t_abs, _ = _run(["abstract", spec, "--out", str(work / "mdps"), "--format", a.format], json_out=False)
         syn = ["synthesize", spec, "--mdps", str(work / "mdps"), "--objective", a.objective, "--out",
                str(work / "pol"), "--adversary", a.adversary]
@@ -72,7 +77,7 @@ def main() -> None:
         g = s.get("guarantee") or {}
         out = {
             "spec": a.spec, "objective": a.objective, "format": a.format, "adversary": a.adversary,
-            "seconds": {"abstract": t_abs, "synthesize": t_syn, "bound_closed_loop": t_bnd,
+            "seconds": {"certify": t_cert, "abstract": t_abs, "synthesize": t_syn, "bound_closed_loop": t_bnd,
                         "abstract+synthesize+bound": t_abs + t_syn + t_bnd, "simulate": t_sim},
             "network_value": s["network"]["value"], "guarantee_lower": g.get("lower"),
             "guarantee_objective": g.get("objective"),

@@ -596,9 +596,10 @@ def simulate(spec: Spec | str | Path, *, runs: int = 10_000, seed: int | None = 
         else:
             theorem, combined = b.bound, b.combined_bound
             exit_total = None if b.exit is None else b.exit.total + T * b.exit.truncation_total
-            if getattr(b, "closed_loop", None) is not None and b.exit is not None:
+            cl = getattr(b, "closed_loop", None)
+            if cl is not None and b.exit is not None:
                 closed, open_combined, combined = True, combined, b.closed_loop_combined
-                exit_total = b.closed_loop.total + T * b.exit.truncation_total
+                exit_total = cl.total + T * b.exit.truncation_total
             notes += b.notes
     else:
         problem = "bound not computed"

@@ -116,17 +116,18 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
                   f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v)
     console.print(t)
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
-    console.print(f"  network lower bound P(every abstract subsystem safe) ≥ {fmt_num(r.network_value, 6)} "
+    event = "reaches its target avoiding" if r.objective.kind == "reach-avoid" else "safe"
+    console.print(f"  network lower bound P(every abstract subsystem {event}) ≥ {fmt_num(r.network_value, 6)} "
                   f"({r.network_rule}{other})")
     if r.infinite is not None:
         console.print(f"  horizon inf: {r.infinite['iterations']} iterations, upper − lower ≤ {fmt_num(r.objective.tolerance)} "
                       f"(at the initial cells {fmt_num(r.infinite['gap_at_initial_cells'], 3)}); values are lower bounds")
-    g = r.guarantee
-    if g is not None:
-        style = "red" if g.vacuous else "green"
-        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid"}[g.objective]
-        console.print(f"  [{style}]concrete network: P({what} at every jM, j ≤ {r.horizon}) ≥ {fmt_num(g.lower, 6)}[/{style}]")
-        for line in g.derivation():
+    gr = r.guarantee
+    if gr is not None:
+        style = "red" if gr.vacuous else "green"
+        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid"}[gr.objective]
+        console.print(f"  [{style}]concrete network: P({what} at every jM, j ≤ {r.horizon}) ≥ {fmt_num(gr.lower, 6)}[/{style}]")
+        for line in gr.derivation():
             console.print(f"    {line}")
     for n in r.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")
