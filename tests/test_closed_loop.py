@@ -283,3 +283,19 @@ coupling:
 network:
   mu: 1.0
 """
+
+
+def test_simulate_compares_with_the_closed_loop_bounds(runner, tmp_path):
+    """simulate --policies --mdps: the sink and violation rows use the closed-loop exit mass and combined bound."""
+    spec = tmp_path / "ring.yaml"
+    spec.write_text(RING3)
+    assert invoke(runner, "abstract", spec, "--out", tmp_path / "m", "--format", "lattice").exit_code == 0
+    assert invoke(runner, "synthesize", spec, "--mdps", tmp_path / "m", "--objective", "min-exit", "--out",
+                  tmp_path / "p").exit_code == 0
+    b = json.loads(invoke(runner, "bound", spec, "--mdps", tmp_path / "m", "--policies", tmp_path / "p",
+                          "--json").stdout)
+    rep = cfabs.simulate(spec, runs=2000, seed=1, mdps=tmp_path / "m", policies=tmp_path / "p")
+    assert rep.closed_loop and rep.open_loop_combined == pytest.approx(b["combined_bound"], abs=1e-12)
+    assert rep.combined_bound == pytest.approx(b["closed_loop_combined_bound"], abs=1e-12)
+    assert rep.exit_mass == pytest.approx(b["closed_loop_exit_mass"] + b["horizon"] * b["truncation"], abs=1e-12)
+    assert [c.bound_name for c in rep.checks][::2] == ["closed-loop combined bound", "closed-loop exit mass"]
