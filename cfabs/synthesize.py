@@ -350,16 +350,7 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], sa
     keyed, wmasks = _policy_classes(lifted, boxes, masks, adversary, obj)
     groups, subs, T, inf = _solve(lifted, fitted.mdps, keyed, wmasks, masks, shrunk, boxes, T, max_bytes, cache_bytes,
                                   progress, notes, obj, eps, safe not in (None, ""))
-    vals = np.array([r.initial_value for r in subs.values()])
-    union = float(max(0.0, 1.0 - np.sum(1.0 - vals)))
-    indep = noise_independent(lifted)
-    if indep and obj.kind != "reach-avoid":
-        net_value, rule = float(np.prod(vals)), "product"
-    else:
-        net_value, rule = union, "union bound"
-        if obj.kind != "reach-avoid":
-            notes.append("the aggregated noises of different subsystems are correlated (M > 1 mixes them), so the "
-                         "network value is the union bound 1 − Σ(1 − V_i), not the product")
+    net_value, rule, union, indep = _network_value(lifted, subs, obj, notes)
     c = max(g.error_correction for g in groups)
     if c > 1e-12:
         notes.append(f"values lowered by T·(n_x+1)·e ≤ {c:.3g} for the MDPs' per-entry error bound e")
@@ -376,6 +367,20 @@ def synthesize(spec: Spec | str | Path, mdps: str | Path | Mapping[str, MDP], sa
         notes.append("no concrete guarantee with ε = 0 (the boxes were not shrunk)")
     res.seconds = time.perf_counter() - t0
     return res
+
+
+def _network_value(lifted: LiftedNetwork, subs: Mapping[str, SubsystemResult], obj: Objective,
+                   notes: list[str]) -> tuple[float, str, float, bool]:
+    """(network value, rule, union value, noises independent): product when independent, else the union bound."""
+    vals = np.array([r.initial_value for r in subs.values()])
+    union = float(max(0.0, 1.0 - np.sum(1.0 - vals)))
+    indep = noise_independent(lifted)
+    if indep and obj.kind != "reach-avoid":
+        return float(np.prod(vals)), "product", union, indep
+    if obj.kind != "reach-avoid":
+        notes.append("the aggregated noises of different subsystems are correlated (M > 1 mixes them), so the "
+                     "network value is the union bound 1 − Σ(1 − V_i), not the product")
+    return union, "union bound", union, indep
 
 
 def _objective(lifted: LiftedNetwork, spec: Spec, objective: str, horizon: int | str | None, safe: Any, reach: Any,
