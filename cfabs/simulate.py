@@ -20,7 +20,7 @@ import scipy.sparse as sp
 from scipy.stats import beta as beta_dist
 
 from .bound import BoundReport, bound
-from .errors import CertificateError, InternalError, SpecError, UsageError
+from .errors import CertificateError, InputError, InternalError, SpecError, UsageError
 from .grid import BoxGrid, InternalGrid
 from .lift import LiftedNetwork, lift
 from .nonlinear import phi_function
@@ -650,7 +650,7 @@ def _bound_for_runs(s: Spec, eps: float, T: int, mdps: Any, policies: Any, input
         return bound(s, eps, T, mdps=mdps)
     try:
         return bound(s, eps, T, mdps=mdps, policies=pol, input=fixed)
-    except UsageError as exc:
+    except InputError as exc:  # a ν̂ that is not representative, policies of other MDPs
         notes.append(f"no closed-loop exit mass: {exc}")
         return bound(s, eps, T, mdps=mdps)
 

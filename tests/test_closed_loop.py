@@ -18,6 +18,7 @@ from cfabs.errors import UsageError
 from cfabs.objectives import reducer
 from cfabs.spec import parse_spec
 from cfabs.store import build_abstraction, load_abstraction, write_abstraction
+from cfabs.store.policies import read_policies
 from cfabs.synthesize import synthesize
 
 # x' = u + 0.3 ς on [-1, 1]: no memory, no internal input (hand-solvable)
@@ -294,6 +295,7 @@ def test_simulate_compares_with_the_closed_loop_bounds(runner, tmp_path):
                   tmp_path / "p").exit_code == 0
     b = json.loads(invoke(runner, "bound", spec, "--mdps", tmp_path / "m", "--policies", tmp_path / "p",
                           "--json").stdout)
+    assert read_policies(tmp_path / "p").objective["kind"] == "min-exit"
     rep = cfabs.simulate(spec, runs=2000, seed=1, mdps=tmp_path / "m", policies=tmp_path / "p")
     assert rep.closed_loop and rep.open_loop_combined == pytest.approx(b["combined_bound"], abs=1e-12)
     assert rep.combined_bound == pytest.approx(b["closed_loop_combined_bound"], abs=1e-12)

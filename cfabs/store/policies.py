@@ -54,6 +54,12 @@ class PolicySet:
     def horizon(self) -> int:
         return int(self.manifest["horizon"])
 
+    @property
+    def objective(self) -> dict[str, Any]:
+        """The synthesis objective recorded in the manifest (``{"kind": "safety"}`` for older directories)."""
+        obj = self.manifest.get("objective")
+        return dict(obj) if isinstance(obj, dict) else {"kind": "safety"}
+
 
 def read_policies(path: str | Path, spec: Spec | None = None, mdps: str | Path | None = None) -> PolicySet:
     """Read ``policies/`` and check it against ``spec`` (and the MDP directory ``mdps``) by hash.
