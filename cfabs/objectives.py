@@ -146,6 +146,17 @@ def solve(mdp: MDP, obj: Objective, keep: np.ndarray, target: np.ndarray | None,
         raise UsageError(f"objective must be one of {', '.join(OBJECTIVES)}, found {obj.kind!r}", "objective")
     if T > 0:
         pol, val = reach_avoid_dp(red, target, avoid, T, progress)
-        return Solved(pol, val, backend)
+        return Solved(_stay(red, pol, target | avoid), val, backend)
     pol, val, up = reach_avoid_inf(red, target, avoid, obj.tolerance, progress=progress)
-    return Solved(pol, val, backend, up)
+    return Solved(_stay(red, pol, target | avoid), val, backend, up)
+
+
+def _stay(red: Reduce, policy: np.ndarray, decided: np.ndarray) -> np.ndarray:
+    """The reach-avoid policy with the min-exit choice on decided states (target, avoid), whose value is fixed.
+
+    The reach-avoid value does not depend on ν̂ there, but the closed-loop exit mass of the guarantee
+    (``docs/derivations.md`` §13) does: a subsystem that has reached its target should stay in its state set.
+    """
+    T, nx = policy.shape
+    pe, _ = min_exit_dp(red, nx, T)
+    return np.where(decided[None, :], pe, policy).astype(np.int32)

@@ -164,3 +164,18 @@ def test_cli_reach_avoid_guarantee_on_the_ring(runner, tmp_path):
     res = invoke(runner, "synthesize", spec, "--mdps", tmp_path / "m", "--reach", "[4, 14]", "--horizon", "inf",
                  "--out", tmp_path / "q")
     assert res.exit_code == 0 and "horizon inf" in res.stdout
+
+
+def test_decided_states_use_the_min_exit_choice():
+    """On target and avoid cells the reach-avoid value is fixed; the stored ν̂ there is the min-exit one."""
+    from cfabs.dp import min_exit_dp
+
+    spec = parse_spec(ONE)
+    mdps = _mdps(spec)
+    r = synthesize(spec, mdps, None, reach="[0.5, 1]", avoid=["[-1, -0.5]"], horizon=4, epsilon=0.0, guarantee=False)
+    g = r.group_of("s")
+    red, _ = reducer(mdps["s"])
+    pe, _ = min_exit_dp(red, g.policy.shape[1], 4)
+    decided = ~g.safe_mask | (g.states[:, 0] >= 0.5)
+    assert decided.any() and (~decided).any()
+    np.testing.assert_array_equal(g.policy[:, decided], pe[:, decided])
