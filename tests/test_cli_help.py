@@ -57,9 +57,10 @@ def test_readme_and_help_list_the_same_options(name):
     assert not unknown, f"README's usage of `cfabs {name}` shows options that do not exist: {sorted(unknown)}"
 
 
-def test_synthesize_safe_is_required(runner, tmp_path):
+def test_synthesize_safe_is_required_for_safety(runner, tmp_path):
+    """--safe is optional for --objective min-exit / reach-avoid, and a usage error (exit 2) without it for safety."""
     safe = next(p for p in COMMANDS["synthesize"].params if "--safe" in p.opts)
-    assert safe.required
+    assert not safe.required and "required for --objective safety" in (safe.help or "")
     r = invoke(runner, "synthesize", REPO / "specs" / "traffic-ring-50-coarse.yaml", "--mdps", tmp_path)
     assert r.exit_code == 2 and "--safe" in r.output
 

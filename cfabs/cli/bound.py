@@ -29,6 +29,12 @@ def run(
     json_out: Annotated[bool, typer.Option("--json", help="Print the result as JSON.")] = False,
     sweeps: Annotated[list[str] | None, typer.Option("--sweep", help="delta=START:STOP:NUM or eps=A,B,C (repeatable).")] = None,
     plot: Annotated[Path | None, typer.Option("--plot", help="With --sweep: write the bound over (δ, ε) to this PNG.")] = None,
+    policies: Annotated[Path | None, typer.Option("--policies", help="Policies of `cfabs synthesize`: also the "
+                                                  "closed-loop exit mass and combined bound (needs --mdps).")] = None,
+    input_: Annotated[float | None, typer.Option("--input", help="A fixed ν̂ (every component) instead of "
+                                                 "--policies, for the closed-loop exit mass.")] = None,
+    adversary: Annotated[str, typer.Option("--adversary", help="Closed loop: internal inputs of neighbours inside "
+                                           "their assumed sets (safe, default) or all of W̃ (full).")] = "safe",
     no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking the --mdps files against their recorded "
                                                                "digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
@@ -43,6 +49,10 @@ def run(
 
     if quantization not in ("radius", "diameter"):
         raise typer.BadParameter(f"expected radius or diameter, found {quantization!r}", param_hint="--quantization")
+    if adversary not in ("safe", "full"):
+        raise typer.BadParameter(f"expected safe or full, found {adversary!r}", param_hint="--adversary")
+    if (policies is not None or input_ is not None) and mdps is None:
+        raise typer.BadParameter("the closed-loop exit mass needs the MDPs: add --mdps DIR", param_hint="--policies")
     if plot is not None and not sweeps:
         raise typer.BadParameter("--plot needs --sweep", param_hint="--plot")
     check_number(eps, "--eps")
@@ -83,7 +93,8 @@ def run(
         return
     with StderrProgress("bound: exit mass") as bar:
         b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
-                  progress=lambda name, t, total: bar.update(t, total, message=name))
+                  progress=lambda name, t, total: bar.update(t, total, message=name),
+                  policies=policies, input=input_, adversary=adversary)
     if json_out:
         print_json(b.to_dict())
     else:
@@ -125,6 +136,12 @@ def render(b: BoundReport) -> None:
         if b.exit.truncation_total:
             table.add_row("MDP row error (T_d · Σ_i per step)", fmt_num(b.horizon * b.exit.truncation_total, 6))
         table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  " + _closeness(b.combined_bound))
+    cl = b.closed_loop
+    if cl is not None and b.closed_loop_combined is not None:
+        table.add_row("exit mass (closed loop)", f"{fmt_num(cl.total, 6)}  ({cl.inputs}; adversary {cl.adversary}"
+                      + ("" if cl.adversary == "full" else f", assuming {cl.assume}") + ")")
+        table.add_row("combined bound (closed loop)",
+                      f"{fmt_num(b.closed_loop_combined, 6)}  →  " + _closeness(b.closed_loop_combined))
     console.print(table)
     for n in b.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")

@@ -22,11 +22,13 @@ if TYPE_CHECKING:
 
 def run(
     spec: Annotated[Path, typer.Argument(help="Spec file.", show_default=False)],
-    safe: Annotated[str, typer.Option("--safe", metavar="BOX", show_default=False,
-                                      help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", "
-                                           "or a YAML/JSON file mapping subsystem names (or \"*\") to boxes.")],
     mdps: Annotated[Path, typer.Option("--mdps", help="MDP directory from `cfabs abstract` (any format).")] = Path("mdps"),
-    horizon: Annotated[int | None, typer.Option("--horizon", min=1, help="T in M-steps (default: the spec's).")] = None,
+    safe: Annotated[str, typer.Option("--safe", metavar="BOX", show_default=False,
+                                      help="One box for every subsystem, e.g. \"[-2,1.5]\" or \"[-inf,20]\", or a "
+                                           "YAML/JSON file mapping subsystem names (or \"*\") to boxes; required "
+                                           "for --objective safety.")] = "",
+    horizon: Annotated[str | None, typer.Option("--horizon", help="T in M-steps (default: the spec's), or inf "
+                                                "(reach-avoid: interval iteration to --tolerance).")] = None,
     epsilon: Annotated[float | None, typer.Option("--epsilon", "--eps", min=0.0,
                                                   help="Shrink the safe boxes by ε, the ε of Thm_1a (default: the spec's; "
                                                        "0: no shrink, no concrete guarantee).")] = None,
@@ -41,6 +43,12 @@ def run(
     max_memory: Annotated[str | None, typer.Option("--max-memory", help="Hold an MDP in memory when its dense array fits "
                                                                         "this (default 512M); otherwise stream it from disk.")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
+    objective: Annotated[str, typer.Option("--objective", help="safety (default), min-exit (min P(sink or leave "
+                                           "--safe)) or reach-avoid (implied by --reach).")] = "safety",
+    reach: Annotated[str | None, typer.Option("--reach", help="Target box (reach-avoid), as --safe.")] = None,
+    avoid: Annotated[list[str] | None, typer.Option("--avoid", help="Box to avoid (repeatable), as --safe.")] = None,
+    tolerance: Annotated[float, typer.Option("--tolerance", min=0.0, help="--horizon inf: stop when upper − lower "
+                                             "≤ this at every state.")] = 1e-6,
     no_verify: Annotated[bool, typer.Option("--no-verify", help="Skip checking the MDP files against their recorded "
                                                                "digests (the output then says UNVERIFIED).")] = False,
 ) -> Outcome | None:
@@ -56,8 +64,15 @@ def run(
     from ..plot import plot_policies
     from ..synthesize import ADVERSARIES, synthesize
 
-    if not safe:
+    if not safe and objective == "safety" and reach is None:
         raise typer.BadParameter("give the safe set, e.g. --safe \"[-2,1.5]\"", param_hint="--safe")
+    if horizon is not None and horizon.strip().lower() != "inf":
+        try:
+            ok = int(horizon) >= 1
+        except ValueError:
+            ok = False
+        if not ok:
+            raise typer.BadParameter(f"expected an integer >= 1 or inf, found {horizon!r}", param_hint="--horizon")
     if adversary not in ADVERSARIES:
         raise typer.BadParameter(f"expected one of {', '.join(ADVERSARIES)}, found {adversary!r}", param_hint="--adversary")
     if not mdps.is_dir():
@@ -70,9 +85,10 @@ def run(
     s = load_spec(spec)
     t0 = time.perf_counter()
     with StderrProgress("synthesize: DP steps") as bar:
-        result = synthesize(s, mdps, safe, horizon=horizon, epsilon=epsilon, adversary=adversary,
-                            guarantee=not no_guarantee, cache_bytes=cache, progress=lambda done, total: bar.update(done, total),
-                            verify=not no_verify)
+        result = synthesize(s, mdps, safe or None, horizon=horizon, epsilon=epsilon, adversary=adversary,
+                            guarantee=not no_guarantee, cache_bytes=cache,
+                            progress=lambda done, total: bar.update(done, total), objective=objective,
+                            reach=reach, avoid=avoid or (), tolerance=tolerance, verify=not no_verify)
     result.write(out, force=force)
     plots = plot_policies(result, plot) if plot is not None else []
     seconds = time.perf_counter() - t0
@@ -88,7 +104,7 @@ def run(
 
 def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> None:
     console = stdout_console()
-    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — safety synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
+    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.objective.kind} synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
                   f"ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
     columns = [("subsystems", "left", 0), ("n_x·n_w·n_u", "right", 1), ("safe", "left", 0), ("shrunk", "left", 3),
                ("safe cells", "right", 0), ("adv. ŵ", "right", 2), ("V₀", "right", 0)]
@@ -105,13 +121,18 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
               legend={"shrunk": "safe box shrunk by ε", "adv. ŵ": "internal-input points the adversary uses",
                       "V₀": "worst-case safety probability V_0(x̂(0)) from the initial state"})
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
-    console.print(f"  network lower bound P(every abstract subsystem safe) ≥ {fmt_num(r.network_value, 6)} "
+    event = "reaches its target avoiding" if r.objective.kind == "reach-avoid" else "safe"
+    console.print(f"  network lower bound P(every abstract subsystem {event}) ≥ {fmt_num(r.network_value, 6)} "
                   f"({r.network_rule}{other})")
-    g = r.guarantee
-    if g is not None:
-        style = "red" if g.vacuous else "green"
-        console.print(f"  [{style}]concrete network: P(safe at every jM, j ≤ {r.horizon}) ≥ {fmt_num(g.lower, 6)}[/{style}]")
-        for line in g.derivation():
+    if r.infinite is not None:
+        console.print(f"  horizon inf: {r.infinite['iterations']} iterations, upper − lower ≤ {fmt_num(r.objective.tolerance)} "
+                      f"(at the initial cells {fmt_num(r.infinite['gap_at_initial_cells'], 3)}); values are lower bounds")
+    gr = r.guarantee
+    if gr is not None:
+        style = "red" if gr.vacuous else "green"
+        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid"}[gr.objective]
+        console.print(f"  [{style}]concrete network: P({what} at every jM, j ≤ {r.horizon}) ≥ {fmt_num(gr.lower, 6)}[/{style}]")
+        for line in gr.derivation():
             console.print(f"    {line}")
     for n in r.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")
