@@ -35,16 +35,21 @@ import numpy as np
 import scipy.linalg
 
 from .bound import BoundReport, bound, theorem_bound
+from .certify_decomposed import decomposed_search
 from .certify_exact import exact_summary, rounded_exact
 from .certify_gain import pattern_search
-from .certify_sdp import _Class, _classes, _effective_A, _Problem, gain_is_free
+from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free
 from .check import CheckReport, check
-from .errors import CertificateError, SpecError
+from .errors import CertificateError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .lmi import DEFAULT_TOL
 from .spec import Certificate, InputPoints, Network, Spec
 
 Status = Literal["certified", "infeasible", "inconclusive"]
+Method = Literal["joint", "decomposed", "auto"]
+
+#: auto: the joint SDP when its Con_1a has at most this many states (or reduces to eigenvalues)
+JOINT_MAX_STATES = 40
 
 KAPPA_GRID = (0.999, 0.995, 0.99, 0.97, 0.9, 0.8, 0.6)
 PI_GRID = (0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
@@ -413,11 +418,14 @@ class _Search:
 
 
 def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *, tol: float = DEFAULT_TOL,
-            reoptimise_all: bool = False, progress: Callable[[str], None] | None = None) -> CertifyResult:
+            reoptimise_all: bool = False, progress: Callable[[str], None] | None = None,
+            method: Method = "auto", scheduler: str | None = None) -> CertifyResult:
     """Find certificates for ``spec`` (``M: auto`` tries M = 1..max_M and keeps the smallest that works).
 
     Subsystems that already have a certificate keep it unless ``reoptimise_all``;
-    when every subsystem has one, the spec is only verified.
+    when every subsystem has one, the spec is only verified. ``method``: ``joint`` (one SDP with
+    ``Con_1a``, tightest), ``decomposed`` (local SDPs tied by a norm condition, :mod:`cfabs.certify_decomposed`;
+    on ``scheduler``, a dask.distributed address, when given) or ``auto`` (:func:`choose_method`).
 
     Returns
     -------
@@ -443,7 +451,10 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
         raise CertificateError("keeping the given certificates needs network.mu = 1 (certify absorbs the weights "
                                "into the certificates); pass --all to re-optimise every certificate")
     for M in Ms:
-        res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
+        if choose_method(spec, M, method, keep) == "decomposed":
+            res = certify_decomposed_M(spec, M, eps, T, tol=tol, scheduler=scheduler, progress=progress)
+        else:
+            res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
         total += res.solves
         if res.status == "certified":  # what is written: short decimals that hold exactly
             res = rounded_exact(res, spec, eps, T, tol)
@@ -458,6 +469,56 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     if spec.M == "auto":
         messages.append(f"no M in 1..{Ms[-1]} could be certified")
     return CertifyResult(status, last.M, messages=messages, solves=total)
+
+
+def choose_method(spec: Spec, M: int, method: Method, keep: bool) -> Literal["joint", "decomposed"]:
+    """``auto``: joint when Con_1a has <= JOINT_MAX_STATES states or reduces to eigenvalues
+    (identical scalar auxiliary subsystems, normal G_a), or when given certificates are kept; else decomposed."""
+    kept = keep and any(s.certificate is not None for s in spec.subsystems)
+    if method == "decomposed":
+        if kept:
+            raise UsageError("--method decomposed re-optimises every certificate; pass --all as well, or use "
+                             "--method joint to keep the given ones")
+        return "decomposed"
+    if method == "joint" or kept:
+        return "joint"
+    if sum(s.n for s in spec.subsystems) <= JOINT_MAX_STATES:
+        return "joint"
+    net = lift(spec, M=M)
+    classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
+                       [a.internal_grid.error("radius") for a in net.subsystems])
+    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_aux):
+        return "joint"
+    return "decomposed"
+
+
+def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFAULT_TOL,
+                         scheduler: str | None = None, progress: Callable[[str], None] | None = None) -> CertifyResult:
+    """The decomposed search at a fixed M, verified by the independent :func:`cfabs.check.check` and bound."""
+    net = lift(spec, M=M)
+    messages: list[str] = []
+    solves = 0
+    for cheap in (False, True):  # ARPACK's ‖G_a‖ first; the cheap upper bound when its result fails check
+        found = decomposed_search(net, horizon, eps, scheduler=scheduler, cheap_norm=cheap, progress=progress)
+        solves += found.solves
+        if found.certificates is None:
+            return CertifyResult("infeasible", M, messages=[found.message], solves=solves)
+        candidate = _with_certificates(spec, net, found.classes, found.certificates, found.mu_bar, M)
+        owner = {i: found.certificates[k] for k, c in enumerate(found.classes) for i in c.members}
+        lifted = dataclasses.replace(net, spec=candidate, subsystems=[
+            dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
+        rep = check(candidate, tol=tol, lifted=lifted)
+        if rep.passed:
+            try:
+                br = bound(candidate, eps, horizon, report=rep, on_the_fly_limit=0)
+            except (CertificateError, SpecError) as exc:
+                return CertifyResult("infeasible", M, messages=[f"M = {M}: decomposed: {exc}"], solves=solves)
+            names = net.subsystems
+            return CertifyResult("certified", M, {names[i].name: c for i, c in owner.items()}, mu_bar=found.mu_bar,
+                                 bound=br, check=rep, scalars=found.scalars, solves=solves)
+        messages.append(f"M = {M}: the decomposed certificates fail the independent check"
+                        f"{' with the estimated ‖G_a‖' if not cheap else ''}")
+    return CertifyResult("infeasible", M, messages=messages, solves=solves)
 
 
 def _verify_only(spec: Spec, eps: float, T: int, tol: float) -> CertifyResult:

@@ -23,11 +23,15 @@ from typing import Literal
 import numpy as np
 
 from .lift import AuxSubsystem
+from .sparse_lmi import decide as decide_sparse
+from .sparse_lmi import network_matrix_sparse
 from .spec import Certificate, Nonlinear
 
 Status = Literal["holds", "fails", "inconclusive"]
 
 DEFAULT_TOL = 1e-9
+SPARSE_MIN_DIM = 400  # Con_1a of more states and a sparse G_a is decided by sparse factorisations
+SPARSE_MAX_DENSITY = 0.05  # nonzero fraction of G_a up to which it counts as sparse
 
 
 @dataclass(frozen=True)
@@ -170,16 +174,36 @@ def network_lmi_matrix(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarr
     return _sym(S)
 
 
-def network_lmi(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray, tol: float = DEFAULT_TOL) -> Outcome:
-    """Outcome of ``Con_1a``: margin −λmax([G_a; I]ᵀ X_cmp [G_a; I])."""
+def network_lmi(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray, tol: float = DEFAULT_TOL,
+                method: Literal["auto", "dense", "sparse"] = "auto") -> Outcome:
+    """Outcome of ``Con_1a``: margin −λmax([G_a; I]ᵀ X_cmp [G_a; I]).
+
+    ``dense``: eigenvalues of the dense matrix; ``sparse`` (:mod:`cfabs.sparse_lmi`): sparse LDLᵀ
+    factorisations decide, the margin is the largest one they prove; ``auto``: sparse above
+    SPARSE_MIN_DIM states when at most SPARSE_MAX_DENSITY of G_a is nonzero.
+    """
+    scale = _network_scale(G_aux, certs, mu)
+    dim = G_aux.shape[1]
+    sparse = dim > SPARSE_MIN_DIM and np.count_nonzero(G_aux) <= SPARSE_MAX_DENSITY * G_aux.size
+    if method == "sparse" or (method == "auto" and sparse):
+        S_sp = network_matrix_sparse(G_aux, certs, mu)
+        threshold = float(-tol * max(1.0, scale))
+        band = 64.0 * max(dim, 1) * np.finfo(float).eps * max(1.0, scale)
+        status, margin, detail = decide_sparse(S_sp, threshold, band)
+        return Outcome(status, margin, threshold, detail)  # type: ignore[arg-type]
     S = network_lmi_matrix(G_aux, certs, mu)
     lam_max = float(np.linalg.eigvalsh(S)[-1])
+    return judge(-lam_max, scale, S.shape[0], tol)
+
+
+def _network_scale(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray) -> float:
+    """‖[G_a; I]‖² ‖X_cmp‖ bounded above cheaply (the scale of the Con_1a tolerance)."""
     # the norm of a block-diagonal matrix is the largest block norm; for G_a the cheap upper
     # bound sqrt(‖G‖₁‖G‖∞) >= ‖G‖₂ keeps the scale honest without an SVD of a large matrix
     x_norm = max(max(mu_i * max(_norm2(c.X11), _norm2(c.X12), _norm2(c.X22)) for mu_i, c in zip(mu, certs)), 0.0)
     g_norm = math.sqrt(float(np.abs(G_aux).sum(axis=0).max(initial=0.0)) * float(np.abs(G_aux).sum(axis=1).max(initial=0.0)))
     stack_norm2 = 1.0 + g_norm ** 2
-    return judge(-lam_max, stack_norm2 * x_norm, S.shape[0], tol)
+    return stack_norm2 * x_norm
 
 
 def psi_coefficient(cert: Certificate, nonlinear: bool) -> float:

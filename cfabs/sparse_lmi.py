@@ -1,0 +1,94 @@
+"""``Con_1a`` for large sparse networks without dense network-sized matrices (docs/derivations.md §5c).
+
+S = G_aᵀ X11 G_a + G_aᵀ X12 + X12ᵀ G_a + X22 is assembled as a scipy.sparse matrix. The verdict
+comes from sparse LDLᵀ factorisations (qdldl: a fill-reducing symmetric permutation, no pivoting):
+P (−S − ηI) Pᵀ = L D Lᵀ with L unit lower triangular and every d_j > 0 proves −S − ηI ≻ 0
+(Sylvester's law of inertia), i.e. λmax(S) < −η; a zero or negative pivot means it is not positive
+definite. The reported margin is the largest η proved this way; −λmax(S) from ARPACK is an estimate,
+reported in the detail only. Floating-point error is covered by the same band as the dense
+eigenvalue verdict (:func:`cfabs.lmi.judge`).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import qdldl
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from .spec import Certificate
+
+
+def block_diag_sparse(blocks: list[np.ndarray], mu: np.ndarray) -> sp.csr_matrix:
+    """Block-diagonal sparse matrix of μ_i · blocks[i] (blocks may be rectangular or empty)."""
+    rows, cols, vals = [], [], []
+    r0 = c0 = 0
+    for m, B in zip(mu, blocks):
+        B = np.atleast_2d(np.asarray(B, dtype=float)) if np.size(B) else np.zeros(np.shape(B) or (0, 0))
+        if B.size:
+            rr, cc = np.nonzero(np.ones_like(B, dtype=bool))
+            rows.append(rr + r0)
+            cols.append(cc + c0)
+            vals.append(m * B.ravel())
+        r0 += B.shape[0]
+        c0 += B.shape[1]
+    if not rows:
+        return sp.csr_matrix((r0, c0))
+    return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, c0))
+
+
+def network_matrix_sparse(G: np.ndarray | sp.spmatrix, certs: list[Certificate], mu: np.ndarray) -> sp.csc_matrix:
+    """The ``Con_1a`` matrix [G_a; I]ᵀ X_cmp [G_a; I] as a symmetric sparse matrix."""
+    Gs = sp.csr_matrix(G)
+    X11 = block_diag_sparse([c.X11 for c in certs], mu)
+    X12 = block_diag_sparse([c.X12 for c in certs], mu)
+    X22 = block_diag_sparse([c.X22 for c in certs], mu)
+    S = Gs.T @ X11 @ Gs + Gs.T @ X12 + X12.T @ Gs + X22
+    return sp.csc_matrix(0.5 * (S + S.T))
+
+
+def positive_definite(A: sp.spmatrix) -> bool:
+    """Whether the sparse LDLᵀ of the symmetric ``A`` succeeds with every pivot > 0 (proof of A ≻ 0)."""
+    if A.shape[0] == 0:
+        return True
+    try:
+        solver = qdldl.Solver(sp.triu(A, format="csc"), upper=True)
+    except ValueError:  # a zero pivot: not positive definite
+        return False
+    d = np.asarray(solver.factors()[1])
+    return bool(np.all(np.isfinite(d)) and np.all(d > 0.0))
+
+
+def lambda_max_estimate(S: sp.spmatrix) -> float:
+    """ARPACK estimate of λmax(S) (an estimate, never a verdict); nan when it does not converge."""
+    n = S.shape[0]
+    if n <= 2:
+        return float(np.linalg.eigvalsh(S.toarray())[-1])
+    try:
+        v0 = np.ones(n) / math.sqrt(n)  # deterministic start
+        return float(spla.eigsh(S, k=1, which="LA", tol=1e-8, v0=v0, maxiter=20 * n,
+                                return_eigenvectors=False)[0])
+    except spla.ArpackNoConvergence:
+        return math.nan
+
+
+def decide(S: sp.spmatrix, threshold: float, band: float) -> tuple[str, float, str]:
+    """(status, margin, detail) of ``−λmax(S) >= threshold`` decided by factorisations (see module docstring)."""
+    eye = sp.identity(S.shape[0], format="csc")
+    est = lambda_max_estimate(S)
+    tries = []
+    if math.isfinite(est) and est < 0.0:
+        tries.append(-est * (1.0 - 1e-3) - band)
+    tries.append(threshold + band)
+    for eta in tries:
+        if eta >= threshold + band and positive_definite(-S - eta * eye):
+            return "holds", float(eta), (f"sparse LDLᵀ proves λmax(S) < {-eta:.6g}; ARPACK estimate "
+                                         f"λmax(S) ≈ {est:.6g}")
+    if not positive_definite(-S - (threshold - band) * eye):
+        margin = -est if math.isfinite(est) else math.nan
+        return "fails", margin, (f"sparse LDLᵀ of −S − ({threshold - band:.3g}) I has a pivot <= 0; "
+                                 f"ARPACK estimate λmax(S) ≈ {est:.6g}")
+    return "inconclusive", -est if math.isfinite(est) else math.nan, (
+        f"within the factorisation's error band ({band:.1e}) of the threshold; ARPACK estimate λmax(S) ≈ {est:.6g}")
