@@ -508,14 +508,10 @@ def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: f
         lifted = dataclasses.replace(net, spec=candidate, subsystems=[
             dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
         rep = check(candidate, tol=tol, lifted=lifted)
-        if rep.passed:
-            try:
-                br = bound(candidate, eps, horizon, report=rep, on_the_fly_limit=0)
-            except (CertificateError, SpecError) as exc:
-                return CertifyResult("infeasible", M, messages=[f"M = {M}: decomposed: {exc}"], solves=solves)
+        if rep.passed:  # the bound is computed by certify() from the rounded certificates (certify_exact)
             names = net.subsystems
             return CertifyResult("certified", M, {names[i].name: c for i, c in owner.items()}, mu_bar=found.mu_bar,
-                                 bound=br, check=rep, scalars=found.scalars, solves=solves)
+                                 check=rep, scalars=found.scalars, solves=solves)
         messages.append(f"M = {M}: the decomposed certificates fail the independent check"
                         f"{' with the estimated ‖G_a‖' if not cheap else ''}")
     return CertifyResult("infeasible", M, messages=messages, solves=solves)

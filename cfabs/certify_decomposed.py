@@ -102,7 +102,7 @@ def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler
         progress(f"decomposed: scoring {len(points)} points × {len(classes)} classes (‖G_a‖ ≤ {g:.4g})")
     vals = np.concatenate(map_chunks(score_chunk, batches(datas), points, scheduler=scheduler), axis=0)
     total = vals.sum(axis=0) + np.array([_beta_term(p, g, beta2, 0.5) if need_beta else 0.0 for p in points])
-    solves = vals.size  # batched SDP solves
+    solves = len(datas) * len(points)  # local SDP solves
     if not np.isfinite(total).any():
         return Decomposed(classes, None, None, solves=solves, message=(
             f"M = {net.M}: no point of the decomposed grid is feasible for every class (‖G_a‖ = {g:.4g}); "
@@ -111,7 +111,7 @@ def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler
     if progress is not None:
         progress(f"decomposed: solving {len(classes)} classes at κ̂ = {pt.kappa_hat:g}, ξ = {pt.xi:.4g}, ζ = {pt.zeta:.4g}")
     sols = [s for chunk in map_chunks(solve_chunk, batches(datas), pt, scheduler=scheduler) for s in chunk]
-    solves += len(batches(datas)) * 9
+    solves += len(datas) * 9
     if any(s is None for s in sols):
         return Decomposed(classes, None, None, solves=solves, message=f"M = {net.M}: a local SDP failed at the chosen point")
     good = [s for s in sols if s is not None]

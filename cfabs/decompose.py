@@ -11,17 +11,18 @@ the best point is re-solved with a per-class search over π_k.
 
 from __future__ import annotations
 
+import functools
 import math
-import warnings
 from dataclasses import dataclass
 from typing import Any
 
-import cvxpy as cp
+import clarabel
 import numpy as np
+import scipy.sparse as sp
 
 from .lmi import loop_transform
 
-MARGIN = 1e-7  # strict margin of the local LMI
+MARGIN = 1e-5  # strict margin of the local LMI (survives rounding the certificate to 6 digits)
 PI_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
 
 
@@ -81,79 +82,135 @@ def local_data(A: np.ndarray, B: np.ndarray, K: np.ndarray, D: np.ndarray, nonli
     return LocalData(Acl, D, E, F, two_over_b, q, beta, ee, count, pi0, 3.0 if nonlinear is not None else 2.0)
 
 
-BATCH = 16  # classes per SDP: separable blocks solved together (fixed, so results do not depend on workers)
+BATCH = 16  # classes per work item (fixed, so results do not depend on how many workers run them)
+
+
+@functools.lru_cache(maxsize=64)
+def _svec_index(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Rows, columns and weights of Clarabel's svec: upper triangle by columns, off-diagonals × √2."""
+    r, c = [], []
+    for j in range(n):
+        for i in range(j + 1):
+            r.append(i)
+            c.append(j)
+    ra, ca = np.array(r), np.array(c)
+    return ra, ca, np.where(ra == ca, 1.0, math.sqrt(2.0))
+
+
+def _svec(S: np.ndarray) -> np.ndarray:
+    """svec of a stack of symmetric matrices (..., d, d) → (..., d(d+1)/2)."""
+    r, c, w = _svec_index(S.shape[-1])
+    out: np.ndarray = S[..., r, c] * w
+    return out
+
+
+def _sym_basis(n: int) -> list[np.ndarray]:
+    out = []
+    for j in range(n):
+        for i in range(j + 1):
+            E = np.zeros((n, n))
+            E[i, j] = E[j, i] = 1.0
+            out.append(E)
+    return out
+
+
+def _blk(rows: list[list[np.ndarray]]) -> np.ndarray:
+    """np.block for stacks (B, ., .) of matrices."""
+    return np.concatenate([np.concatenate(r, axis=-1) for r in rows], axis=-2)
 
 
 class _LocalSDP:
-    """The local SDPs of a batch of classes as one separable, parametrised problem (DPP)."""
+    """The local SDP of one class, built as LMIs affine in x = (M̃, X11, X12, X22, t, r) and solved by Clarabel."""
 
-    def __init__(self, batch: list[LocalData]):
-        self.kh = cp.Parameter(nonneg=True)
-        self.xi, self.zeta, self.nu = cp.Parameter(nonneg=True), cp.Parameter(nonneg=True), cp.Parameter()
-        self.wv = cp.Parameter(nonneg=True)
-        self.batch = batch
-        self.opp = [cp.Parameter(nonneg=True) for _ in batch]
-        self.wt = [cp.Parameter(nonneg=True) for _ in batch]
-        self.wr = [cp.Parameter(nonneg=True) for _ in batch]
-        self.vars: list[tuple[cp.Variable, ...]] = []
-        cons: list[Any] = []
-        parts: list[Any] = []
-        for k, d in enumerate(batch):
-            c, obj, v = self._block(d, self.opp[k], self.wt[k], self.wr[k])
-            cons += c
-            parts.append(obj)
-            self.vars.append(v)
-        self.parts = parts
-        self.problem = cp.Problem(cp.Minimize(cp.sum(cp.hstack(parts))), cons)
-
-    def _block(self, d: LocalData, opp: Any, wt: Any, wr: Any) -> tuple[list[Any], Any, tuple[cp.Variable, ...]]:
+    def __init__(self, d: LocalData):
         n, p = d.D.shape
-        Mt = cp.Variable((n, n), symmetric=True)
-        X11, X12, X22 = cp.Variable((p, p), symmetric=True), cp.Variable((p, n)), cp.Variable((n, n), symmetric=True)
-        t, r = cp.Variable(nonneg=True), cp.Variable(nonneg=True)
-        A, D = d.A, d.D
+        self.d, self.n, self.p = d, n, p
+        sizes = (n * (n + 1) // 2, p * (p + 1) // 2, p * n, n * (n + 1) // 2, 1, 1)
+        nv = sum(sizes)
+        self.nv = nv
+        B = nv + 1  # row 0: the constants (x = 0); row 1 + j: the unit vector e_j
+        self.Mt, self.X11 = np.zeros((B, n, n)), np.zeros((B, p, p))
+        self.X12, self.X22 = np.zeros((B, p, n)), np.zeros((B, n, n))
+        self.t, self.r = np.zeros(B), np.zeros(B)
+        k = 1
+        for E in _sym_basis(n):
+            self.Mt[k], k = E, k + 1
+        for E in _sym_basis(p):
+            self.X11[k], k = E, k + 1
+        for i in range(p * n):
+            self.X12[k].flat[i], k = 1.0, k + 1
+        for E in _sym_basis(n):
+            self.X22[k], k = E, k + 1
+        self.t[k], self.r[k + 1] = 1.0, 1.0
+        self.c = np.zeros(B)
+        self.c[0] = 1.0  # constants enter only row 0
+        self._P = sp.csc_matrix((nv, nv))
+        self._A: sp.csc_matrix | None = None
+
+    def _lmis(self, pt: Point, pi: float) -> list[np.ndarray]:
+        """Every constraint matrix (⪰ 0) at x = 0 (row 0) and the linear part for each e_j (rows 1..)."""
+        d, n, p = self.d, self.n, self.p
+        Mt, X11, X12, X22 = self.Mt, self.X11, self.X12, self.X22
+        c = self.c[:, None, None]
+        A, D, opp = d.A, d.D, 1.0 + pi
+        AM, DM = A.T @ Mt, D.T @ Mt
+        X21 = np.swapaxes(X12, 1, 2)
+        B = Mt.shape[0]
         if d.E is None:
-            lhs = cp.bmat([[opp * (A.T @ Mt @ A), A.T @ Mt @ D], [D.T @ Mt @ A, opp * (D.T @ Mt @ D)]])
-            rhs = cp.bmat([[self.kh * Mt + X22, X12.T], [X12, X11]])
+            lhs = _blk([[opp * AM @ A, AM @ D], [DM @ A, opp * DM @ D]])
+            rhs = _blk([[pt.kappa_hat * Mt + X22, X21], [X12, X11]])
         else:
             E, F = d.E, d.F
             assert F is not None
             qd = E.shape[1]
-            lhs = cp.bmat([[opp * (A.T @ Mt @ A), A.T @ Mt @ D, A.T @ Mt @ E],
-                           [D.T @ Mt @ A, opp * (D.T @ Mt @ D), D.T @ Mt @ E],
-                           [E.T @ Mt @ A, E.T @ Mt @ D, opp * (E.T @ Mt @ E)]])
-            rhs = cp.bmat([[self.kh * Mt + X22, X12.T, -F.T],
-                           [X12, X11, np.zeros((p, qd))],
-                           [-F, np.zeros((qd, p)), d.two_over_b * np.eye(qd)]])
-        diff = rhs - lhs
+            EM = E.T @ Mt
+            lhs = _blk([[opp * AM @ A, AM @ D, AM @ E], [DM @ A, opp * DM @ D, DM @ E],
+                        [EM @ A, EM @ D, opp * EM @ E]])
+            rhs = _blk([[pt.kappa_hat * Mt + X22, X21, -c * F.T], [X12, X11, np.zeros((B, p, qd))],
+                        [-c * F, np.zeros((B, qd, p)), c * d.two_over_b * np.eye(qd)]])
         In, Ip = np.eye(n), np.eye(p)
-        cons = [0.5 * (diff + diff.T) >> MARGIN * np.eye(diff.shape[0]), Mt >> In, Mt << t * In,
-                X11 << self.xi * Ip, X11 >> -self.xi * Ip, X11 << r * Ip,
-                cp.bmat([[self.zeta * Ip, X12], [X12.T, self.zeta * In]]) >> 0, X22 << self.nu * In]
-        obj = wt * t + self.wv * cp.trace(Mt @ d.ee) + wr * r
-        return cons, obj, (Mt, X11, X12, X22)
+        local = rhs - lhs - c * MARGIN * np.eye(rhs.shape[-1])
+        return [0.5 * (local + np.swapaxes(local, 1, 2)), Mt - c * In, self.t[:, None, None] * In - Mt,
+                _blk([[c * pt.xi * Ip, X11], [X11, c * pt.xi * Ip]]), self.r[:, None, None] * Ip - X11,
+                _blk([[c * pt.zeta * Ip, X12], [X21, c * pt.zeta * In]]), c * pt.nu * In - X22]
 
-    def solve(self, pt: Point, pis: list[float]) -> list[LocalSolution] | None:
-        """Solutions of every class of the batch at ``pt`` and π_k = ``pis[k]``; None when any is infeasible."""
-        self.kh.value = pt.kappa_hat
-        self.xi.value, self.zeta.value, self.nu.value = pt.xi, pt.zeta, pt.nu
-        self.wv.value = pt.w_v
-        for k, (d, pi) in enumerate(zip(self.batch, pis)):
-            self.opp[k].value = 1.0 + pi
-            self.wt[k].value = pt.w_psi * (1.0 + d.c_psi / pi) * d.q ** 2 * d.count
-            self.wr[k].value = pt.w_psi * d.beta ** 2 * d.count
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore", UserWarning)
-            try:
-                self.problem.solve(solver=cp.CLARABEL)
-            except cp.error.SolverError:
-                return None
-        if self.problem.status != "optimal":  # inaccurate results are never certificates
+    def _csc(self, A: np.ndarray) -> sp.csc_matrix:
+        """``A`` as a CSC matrix with the full pattern (built once per shape; the data is replaced)."""
+        if self._A is None or self._A.shape != A.shape:
+            rows, cols = A.shape
+            self._A = sp.csc_matrix((np.ones(rows * cols), np.tile(np.arange(rows), cols),
+                                     np.arange(0, rows * cols + 1, rows)), shape=A.shape)
+        self._A.data = np.asfortranarray(A).ravel(order="F").copy()
+        return self._A
+
+    def solve(self, pt: Point, pi: float, matrices: bool = True) -> LocalSolution | None:
+        """Minimise the class's objective share at ``pt`` and π; None unless Clarabel reports Solved.
+
+        Without ``matrices`` only the value is returned (the matrices are zero-sized).
+        """
+        d, nv = self.d, self.nv
+        lmis = self._lmis(pt, pi)
+        sv = np.concatenate([_svec(L) for L in lmis], axis=1)  # (nv + 1, total)
+        A = np.vstack([-np.eye(1, nv, nv - 1), -sv[1:].T])  # r >= 0, then s = b − A x ∈ PSD
+        bvec = np.concatenate([[0.0], sv[0]])
+        q = np.zeros(nv)
+        q[nv - 2] = pt.w_psi * (1.0 + d.c_psi / pi) * d.q ** 2 * d.count
+        q[nv - 1] = pt.w_psi * d.beta ** 2 * d.count
+        nM = self.n * (self.n + 1) // 2
+        q[:nM] = pt.w_v * np.einsum("kij,ij->k", self.Mt[1:1 + nM], d.ee)  # w_v tr(M̃ ee)
+        cones = [clarabel.NonnegativeConeT(1)] + [clarabel.PSDTriangleConeT(L.shape[-1]) for L in lmis]
+        settings = clarabel.DefaultSettings()
+        settings.verbose = False
+        solver = clarabel.DefaultSolver(self._P, q, self._csc(A), bvec, cones, settings)
+        sol = solver.solve()
+        if sol.status != clarabel.SolverStatus.Solved:  # inaccurate results are never certificates
             return None
-        sym = lambda X: 0.5 * (X + X.T)  # noqa: E731
-        return [LocalSolution(float(part.value), pi, sym(np.asarray(v[0].value)), sym(np.asarray(v[1].value)),
-                              np.asarray(v[2].value), sym(np.asarray(v[3].value)))
-                for part, pi, v in zip(self.parts, pis, self.vars)]
+        x = np.asarray(sol.x)
+        if not matrices:
+            empty = np.zeros((0, 0))
+            return LocalSolution(float(q @ x), pi, empty, empty, empty, empty)
+        mats = [np.tensordot(x, V[1:], axes=1) for V in (self.Mt, self.X11, self.X12, self.X22)]
+        return LocalSolution(float(q @ x), pi, *mats)
 
 
 def batches(datas: list[LocalData]) -> list[list[LocalData]]:
@@ -162,14 +219,16 @@ def batches(datas: list[LocalData]) -> list[list[LocalData]]:
 
 
 def score_chunk(chunk: list[list[LocalData]], points: list[Point]) -> np.ndarray:
-    """Objective of every batch at every point (π = each class's start value); inf where infeasible."""
-    out = np.full((len(chunk), len(points)), math.inf)
+    """Objective of every batch at every point (π = each class's start value); inf where some class is infeasible."""
+    out = np.zeros((len(chunk), len(points)))
     for i, batch in enumerate(chunk):
-        sdp = _LocalSDP(batch)
-        for j, pt in enumerate(points):
-            sols = sdp.solve(pt, [d.pi0 for d in batch])
-            if sols is not None:
-                out[i, j] = sum(s.value for s in sols)
+        for d in batch:
+            sdp = _LocalSDP(d)
+            for j, pt in enumerate(points):
+                if not math.isfinite(out[i, j]):
+                    continue
+                sol = sdp.solve(pt, d.pi0, matrices=False)
+                out[i, j] += math.inf if sol is None else sol.value
     return out
 
 
@@ -177,21 +236,17 @@ def solve_chunk(chunk: list[list[LocalData]], pt: Point) -> list[LocalSolution |
     """At the chosen point: per class, the best π over π0 · PI_FACTORS, then a refinement ×0.7 … ×1.4."""
     res: list[LocalSolution | None] = []
     for batch in chunk:
-        sdp = _LocalSDP(batch)
-        best: list[LocalSolution | None] = [None] * len(batch)
-        for trial in [[d.pi0 * f for d in batch] for f in PI_FACTORS]:
-            _keep_better(best, sdp.solve(pt, trial))
-        for f in (0.7, 1.4, 0.85, 1.2):
-            pis = [d.pi0 if b is None else b.pi * f for d, b in zip(batch, best)]
-            _keep_better(best, sdp.solve(pt, pis))
-        res += best
+        for d in batch:
+            sdp = _LocalSDP(d)
+            best: LocalSolution | None = None
+            for pi in [d.pi0 * f for f in PI_FACTORS]:
+                best = _better(best, sdp.solve(pt, pi))
+            if best is not None:
+                for f in (0.7, 1.4, 0.85, 1.2):
+                    best = _better(best, sdp.solve(pt, best.pi * f))
+            res.append(best)
     return res
 
 
-def _keep_better(best: list[LocalSolution | None], sols: list[LocalSolution] | None) -> None:
-    if sols is None:
-        return
-    for k, s in enumerate(sols):
-        b = best[k]
-        if b is None or s.value < b.value:
-            best[k] = s
+def _better(best: LocalSolution | None, sol: LocalSolution | None) -> LocalSolution | None:
+    return sol if sol is not None and (best is None or sol.value < best.value) else best
