@@ -10,7 +10,7 @@ from rich.progress import Progress, SpinnerColumn, TextColumn, TimeElapsedColumn
 
 from ..certify import CertifyResult, apply_certificates, certify
 from ..check import check
-from ..errors import CertificateError
+from ..errors import CertificateError, UsageError
 from ..spec import load_spec, write_spec_atomic
 from .outcome import Outcome
 from .render import fmt_num, print_json, stdout_console, styled
@@ -22,21 +22,30 @@ def run(
     eps: Annotated[float | None, typer.Option("--eps", help="ε of the objective (default: the spec's).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the outcome as JSON.")] = False,
     all_: Annotated[bool, typer.Option("--all", help="Re-optimise every certificate, not only the missing ones.")] = False,
+    method: Annotated[str, typer.Option("--method", help="joint (one SDP, tightest), decomposed (local SDPs tied by a "
+                                        "norm condition; scales to large N) or auto.")] = "auto",
+    scheduler: Annotated[str | None, typer.Option("--scheduler", help="dask.distributed scheduler address for the "
+                                                  "decomposed local SDPs (default: $CFABS_SCHEDULER, else local "
+                                                  "processes).", show_default=False)] = None,
 ) -> Outcome | None:
     """Find certificates for which every condition holds and that minimise the Eq_25 bound.
 
     Exit 0 when certified (solver optimal and the independent check passes),
     1 when infeasible or inconclusive; nothing is written then.
     """
+    if method not in ("joint", "decomposed", "auto"):
+        raise UsageError(f"--method must be joint, decomposed or auto; found {method!r}")
     s = load_spec(spec)
     console = stdout_console()
+    kw = {"method": method, "scheduler": scheduler}
     if json_out:
-        result = certify(s, eps, reoptimise_all=all_)
+        result = certify(s, eps, reoptimise_all=all_, **kw)  # type: ignore[arg-type]
     else:
         with Progress(SpinnerColumn(), TextColumn("{task.description}"), TimeElapsedColumn(),
                       console=console, transient=True) as bar:
             task = bar.add_task("certifying", total=None)
-            result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(task, description=msg))
+            result = certify(s, eps, reoptimise_all=all_, progress=lambda msg: bar.update(task, description=msg),
+                             **kw)  # type: ignore[arg-type]
     written = None
     if result.status == "certified":
         certified = apply_certificates(s, result)
@@ -65,6 +74,9 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
         return
     b = result.bound
     sc = result.scalars
+    if sc.get("method") == "decomposed":
+        console.print(f"  decomposed: {sc.get('classes')} local SDPs, ‖G_a‖ ≤ {fmt_num(sc.get('coupling_norm'))}, "
+                      f"ξ = {fmt_num(sc.get('xi'))}, ζ = {fmt_num(sc.get('zeta'))}, ν = {fmt_num(sc.get('nu'))}")
     if "kappa_hat" in sc:
         pis = ", ".join(f"{k}: {fmt_num(v)}" for k, v in list(sc.get("pi", {}).items())[:8])
         console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))}, π = {{{pis}}}, μ̄ = {fmt_num(sc.get('mu_bar'))}, "

@@ -1,0 +1,107 @@
+"""Decomposed certification (docs/derivations.md §5b) against independent computations."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import cvxpy as cp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import cfabs
+from cfabs.certify import certify, choose_method
+from cfabs.decompose import MARGIN, LocalData, Point, _LocalSDP, local_data
+from cfabs.distributed import split
+from cfabs.lmi import local_lmi, network_lmi_matrix
+from cfabs.spec import Certificate
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
+from bench_scale import LIMITS, write_network  # noqa: E402
+
+
+def cvxpy_reference(d: LocalData, pt: Point, pi: float) -> float:
+    """The same local SDP written independently with cvxpy (linear case)."""
+    n, p = d.D.shape
+    Mt = cp.Variable((n, n), symmetric=True)
+    X11, X12, X22 = cp.Variable((p, p), symmetric=True), cp.Variable((p, n)), cp.Variable((n, n), symmetric=True)
+    t, r = cp.Variable(), cp.Variable(nonneg=True)
+    A, D, opp = d.A, d.D, 1 + pi
+    lhs = cp.bmat([[opp * A.T @ Mt @ A, A.T @ Mt @ D], [D.T @ Mt @ A, opp * D.T @ Mt @ D]])
+    rhs = cp.bmat([[pt.kappa_hat * Mt + X22, X12.T], [X12, X11]])
+    diff = rhs - lhs
+    cons = [0.5 * (diff + diff.T) >> MARGIN * np.eye(n + p), Mt >> np.eye(n), Mt << t * np.eye(n),
+            X11 << pt.xi * np.eye(p), X11 >> -pt.xi * np.eye(p), X11 << r * np.eye(p),
+            cp.bmat([[pt.zeta * np.eye(p), X12], [X12.T, pt.zeta * np.eye(n)]]) >> 0, X22 << pt.nu * np.eye(n)]
+    obj = (pt.w_psi * (1 + 2 / pi) * d.q ** 2 * d.count * t + pt.w_v * cp.trace(Mt @ d.ee)
+           + pt.w_psi * d.beta ** 2 * d.count * r)
+    prob = cp.Problem(cp.Minimize(obj), cons)
+    prob.solve(solver=cp.CLARABEL)
+    assert prob.status == "optimal"
+    return float(prob.value)
+
+
+@pytest.mark.parametrize("A,D", [(np.array([[0.5]]), np.array([[0.2]])),
+                                 (np.array([[0.4, 0.1], [0.0, 0.5]]), np.array([[0.1], [0.15]]))])
+def test_local_sdp_matches_cvxpy(A: np.ndarray, D: np.ndarray) -> None:
+    n = A.shape[0]
+    e = np.full(n, 0.01)
+    d = local_data(A, np.zeros((n, 0)), np.zeros((0, n)), D, None, 0.01, 0.02, np.outer(e, e), 3)
+    pt = Point(kappa_hat=0.9, xi=0.2, zeta=0.05, nu=-0.15, w_psi=5.0, w_v=0.3)
+    sol = _LocalSDP(d).solve(pt, 0.8)
+    assert sol is not None
+    assert sol.value == pytest.approx(cvxpy_reference(d, pt, 0.8), rel=1e-5, abs=1e-9)
+    cert = Certificate(Mtilde=sol.Mt, K=None, kappa_hat=0.9, pi=0.8, X11=sol.X11, X12=sol.X12, X22=sol.X22)
+    assert local_lmi(A, np.zeros((n, 0)), D, cert).margin > 0  # Eq_888a, by the independent check's eigenvalues
+    assert float(np.linalg.eigvalsh(sol.X22)[-1]) <= pt.nu + 1e-7
+    assert float(np.linalg.norm(sol.X12, 2)) <= pt.zeta + 1e-7
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000), N=st.integers(1, 10))
+def test_norm_condition_bounds_lambda_max(seed: int, N: int) -> None:
+    """λmax(S) ≤ g²ξ + 2gζ + ν for block-diagonal X with ‖X11_i‖ ≤ ξ, ‖X12_i‖ ≤ ζ, X22_i ⪯ ν I (dense eigvalsh)."""
+    rng = np.random.default_rng(seed)
+    ns = [1 + (i % 2) for i in range(N)]
+    G = rng.uniform(-1, 1, size=(N, sum(ns))) * (rng.random((N, sum(ns))) < 0.3)
+    xi, zeta, nu = 0.7, 0.3, -0.4
+    certs = []
+    for n in ns:
+        X11 = np.array([[rng.uniform(-xi, xi)]])
+        X12 = rng.normal(size=(1, n))
+        X12 *= rng.uniform(0, zeta) / max(np.linalg.norm(X12, 2), 1e-12)
+        R = rng.normal(size=(n, n))
+        certs.append(Certificate(Mtilde=np.eye(n), K=None, kappa_hat=0.9, pi=1.0, X11=X11, X12=X12,
+                                 X22=nu * np.eye(n) - R @ R.T))
+    g = float(np.linalg.norm(G, 2))
+    lam = float(np.linalg.eigvalsh(network_lmi_matrix(G, certs, np.ones(N)))[-1])
+    assert lam <= g * g * xi + 2 * g * zeta + nu + 1e-12
+
+
+def test_decomposed_certify_passes_independent_check(tmp_path: Path) -> None:
+    spec = cfabs.load_spec(write_network(24, tmp_path), limits=LIMITS)
+    res = certify(spec, method="decomposed")
+    assert res.status == "certified" and res.scalars["method"] == "decomposed"
+    certified = cfabs.apply_certificates(spec, res)
+    rep = cfabs.check(certified)
+    assert rep.passed
+    S = network_lmi_matrix(rep.lifted.G_aux, [s.certificate for s in certified.subsystems], np.ones(spec.N))
+    assert float(np.linalg.eigvalsh(S)[-1]) < 0  # Con_1a by dense eigenvalues
+    assert 0 < res.bound.raw_bound < 1
+
+
+def test_auto_keeps_shipped_specs_on_the_joint_sdp(traffic_spec, case1_spec, nonlinear_spec, tmp_path: Path) -> None:
+    assert choose_method(traffic_spec, 1, "auto", keep=False) == "joint"  # one scalar class, circulant G
+    assert choose_method(nonlinear_spec, 1, "auto", keep=False) == "joint"  # one class, complete graph
+    assert choose_method(case1_spec, 2, "auto", keep=False) == "joint"  # 4 states
+    big = cfabs.load_spec(write_network(60, tmp_path), limits=LIMITS)
+    assert choose_method(big, 1, "auto", keep=False) == "decomposed"  # 90 states, 60 classes
+
+
+def test_split_keeps_order() -> None:
+    items = list(range(11))
+    parts = split(items, 4)
+    assert [x for p in parts for x in p] == items and len(parts) == 4
+    assert max(map(len, parts)) - min(map(len, parts)) <= 1
