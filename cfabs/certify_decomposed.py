@@ -22,6 +22,7 @@ from .certify_sdp import _Class, _classes
 from .decompose import LocalData, LocalSolution, Point, batches, local_data, score_chunk, solve_chunk
 from .distributed import map_chunks
 from .lift import LiftedNetwork
+from .lmi import abs_norm_bound
 from .spec import Certificate
 
 KAPPA_GRID = (0.9, 0.97, 0.99)
@@ -48,8 +49,7 @@ def coupling_norm(G: np.ndarray, cheap: bool = False) -> float:
     """‖G_a‖₂: dense SVD for small G, ARPACK (×(1 + 1e-6)) for large, sqrt(‖G‖₁‖G‖∞) with ``cheap``."""
     if G.size == 0:
         return 0.0
-    A = np.abs(G)
-    bound = math.sqrt(float(A.sum(axis=0).max()) * float(A.sum(axis=1).max()))
+    bound = abs_norm_bound(G)
     if cheap:
         return bound
     if max(G.shape) <= DENSE_NORM_MAX:

@@ -21,6 +21,7 @@ from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
+import scipy.sparse as sp
 
 from .lift import AuxSubsystem
 from .sparse_lmi import decide as decide_sparse
@@ -196,12 +197,20 @@ def network_lmi(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray, tol
     return judge(-lam_max, scale, S.shape[0], tol)
 
 
+def abs_norm_bound(G: np.ndarray) -> float:
+    """sqrt(‖G‖₁ ‖G‖∞) >= ‖G‖₂, computed on a sparse copy (no dense |G| of a large network)."""
+    if G.size == 0:
+        return 0.0
+    A = abs(sp.csr_matrix(G))
+    return math.sqrt(float(A.sum(axis=0).max()) * float(A.sum(axis=1).max()))
+
+
 def _network_scale(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray) -> float:
     """‖[G_a; I]‖² ‖X_cmp‖ bounded above cheaply (the scale of the Con_1a tolerance)."""
     # the norm of a block-diagonal matrix is the largest block norm; for G_a the cheap upper
     # bound sqrt(‖G‖₁‖G‖∞) >= ‖G‖₂ keeps the scale honest without an SVD of a large matrix
     x_norm = max(max(mu_i * max(_norm2(c.X11), _norm2(c.X12), _norm2(c.X22)) for mu_i, c in zip(mu, certs)), 0.0)
-    g_norm = math.sqrt(float(np.abs(G_aux).sum(axis=0).max(initial=0.0)) * float(np.abs(G_aux).sum(axis=1).max(initial=0.0)))
+    g_norm = abs_norm_bound(G_aux)
     stack_norm2 = 1.0 + g_norm ** 2
     return stack_norm2 * x_norm
 
