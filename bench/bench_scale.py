@@ -71,21 +71,25 @@ def write_network(N: int, folder: Path, seed: int = 0) -> Path:
     return path
 
 
-def _child(fn: Callable[[], str], q: Any) -> None:
+MAX_MEMORY = 6 * 2**30  # address-space cap of each child (protects the shared machine); --max-memory-gb
+
+
+def _child(fn: Callable[[], str], q: Any, max_memory: int) -> None:
+    resource.setrlimit(resource.RLIMIT_AS, (max_memory, max_memory))
     t0 = time.perf_counter()
     try:
         info = fn()
-    except Exception as exc:  # noqa: BLE001 - reported in the table
+    except (Exception, MemoryError) as exc:  # noqa: BLE001 - reported in the table
         info = f"error: {type(exc).__name__}: {str(exc)[:80]}"
     dt = time.perf_counter() - t0
     q.put((dt, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0, info))
 
 
-def timed(fn: Callable[[], str], timeout: float) -> tuple[float | None, float | None, str]:
+def timed(fn: Callable[[], str], timeout: float, max_memory: int = MAX_MEMORY) -> tuple[float | None, float | None, str]:
     """(seconds, peak RSS MiB, info) of ``fn`` in a forked child; seconds None on timeout."""
     ctx = mp.get_context("fork")
     q = ctx.Queue()
-    p = ctx.Process(target=_child, args=(fn, q))
+    p = ctx.Process(target=_child, args=(fn, q, max_memory))
     p.start()
     p.join(timeout)
     if p.is_alive():

@@ -48,8 +48,10 @@ from .spec import Certificate, InputPoints, Network, Spec
 Status = Literal["certified", "infeasible", "inconclusive"]
 Method = Literal["joint", "decomposed", "auto"]
 
-#: auto: the joint SDP when its Con_1a has at most this many states (or reduces to eigenvalues)
+#: auto: the joint SDP when its Con_1a has at most this many states and classes (its coordinate search
+#: over π_i grows with the classes), or when it reduces to eigenvalues
 JOINT_MAX_STATES = 40
+JOINT_MAX_CLASSES = 6
 
 KAPPA_GRID = (0.999, 0.995, 0.99, 0.97, 0.9, 0.8, 0.6)
 PI_GRID = (0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
@@ -472,8 +474,8 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
 
 
 def choose_method(spec: Spec, M: int, method: Method, keep: bool) -> Literal["joint", "decomposed"]:
-    """``auto``: joint when Con_1a has <= JOINT_MAX_STATES states or reduces to eigenvalues
-    (identical scalar auxiliary subsystems, normal G_a), or when given certificates are kept; else decomposed."""
+    """``auto``: joint when Con_1a reduces to eigenvalues (one scalar class, normal G_a), has <= JOINT_MAX_STATES
+    states and <= JOINT_MAX_CLASSES classes, or when given certificates are kept; else decomposed."""
     kept = keep and any(s.certificate is not None for s in spec.subsystems)
     if method == "decomposed":
         if kept:
@@ -482,12 +484,12 @@ def choose_method(spec: Spec, M: int, method: Method, keep: bool) -> Literal["jo
         return "decomposed"
     if method == "joint" or kept:
         return "joint"
-    if sum(s.n for s in spec.subsystems) <= JOINT_MAX_STATES:
-        return "joint"
     net = lift(spec, M=M)
     classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
                        [a.internal_grid.error("radius") for a in net.subsystems])
     if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_aux):
+        return "joint"
+    if sum(a.n for a in net.subsystems) <= JOINT_MAX_STATES and len(classes) <= JOINT_MAX_CLASSES:
         return "joint"
     return "decomposed"
 
@@ -501,10 +503,11 @@ def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: f
     for cheap in (False, True):  # ARPACK's ‖G_a‖ first; the cheap upper bound when its result fails check
         found = decomposed_search(net, horizon, eps, scheduler=scheduler, cheap_norm=cheap, progress=progress)
         solves += found.solves
-        if found.certificates is None:
+        certs = found.certificates
+        if certs is None:
             return CertifyResult("infeasible", M, messages=[found.message], solves=solves)
-        candidate = _with_certificates(spec, net, found.classes, found.certificates, found.mu_bar, M)
-        owner = {i: found.certificates[k] for k, c in enumerate(found.classes) for i in c.members}
+        candidate = _with_certificates(spec, net, found.classes, certs, found.mu_bar, M)
+        owner = {i: certs[k] for k, c in enumerate(found.classes) for i in c.members}
         lifted = dataclasses.replace(net, spec=candidate, subsystems=[
             dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
         rep = check(candidate, tol=tol, lifted=lifted)

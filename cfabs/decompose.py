@@ -241,8 +241,8 @@ def solve_chunk(chunk: list[list[LocalData]], pt: Point) -> list[LocalSolution |
             best: LocalSolution | None = None
             for pi in [d.pi0 * f for f in PI_FACTORS]:
                 best = _better(best, sdp.solve(pt, pi))
-            if best is not None:
-                for f in (0.7, 1.4, 0.85, 1.2):
+            for f in (0.7, 1.4, 0.85, 1.2):
+                if best is not None:
                     best = _better(best, sdp.solve(pt, best.pi * f))
             res.append(best)
     return res

@@ -60,7 +60,7 @@ def _dask_map(fn: Callable[[list[T], Any], R], items: Sequence[T], arg: Any, add
     except ImportError as exc:
         raise MissingDependencyError(f"--scheduler {address} needs dask.distributed; found: {exc}. Fix: "
                                      "pip install 'cfabs[cluster]'") from exc
-    with Client(address, set_as_default=False) as client:
+    with Client(address, set_as_default=False) as client:  # type: ignore[no-untyped-call]
         n = max(1, len(client.scheduler_info().get("workers", {})))
         chunks = split(items, 4 * n)
         futures = client.map(fn, chunks, [arg] * len(chunks), pure=False)

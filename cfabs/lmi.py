@@ -212,7 +212,7 @@ def _network_scale(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray) 
     x_norm = max(max(mu_i * max(_norm2(c.X11), _norm2(c.X12), _norm2(c.X22)) for mu_i, c in zip(mu, certs)), 0.0)
     g_norm = abs_norm_bound(G_aux)
     stack_norm2 = 1.0 + g_norm ** 2
-    return stack_norm2 * x_norm
+    return float(stack_norm2 * x_norm)
 
 
 def psi_coefficient(cert: Certificate, nonlinear: bool) -> float:

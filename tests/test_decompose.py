@@ -98,6 +98,9 @@ def test_auto_keeps_shipped_specs_on_the_joint_sdp(traffic_spec, case1_spec, non
     assert choose_method(case1_spec, 2, "auto", keep=False) == "joint"  # 4 states
     big = cfabs.load_spec(write_network(60, tmp_path), limits=LIMITS)
     assert choose_method(big, 1, "auto", keep=False) == "decomposed"  # 90 states, 60 classes
+    small = cfabs.load_spec(write_network(10, tmp_path), limits=LIMITS)
+    assert choose_method(small, 1, "auto", keep=False) == "decomposed"  # 15 states but 10 classes
+    assert choose_method(small, 1, "joint", keep=False) == "joint"
 
 
 def test_split_keeps_order() -> None:
