@@ -19,15 +19,15 @@ import scipy.sparse.linalg as spla
 
 from .bound import theorem_bound
 from .certify_sdp import _Class, _classes
-from .decompose import LocalData, LocalSolution, Point, batches, local_data, score_chunk, solve_chunk
+from .decompose import PI_FACTORS, PI_SCORE, LocalData, LocalSolution, Point, batches, local_data, score_chunk, solve_chunk
 from .distributed import map_chunks
 from .lift import LiftedNetwork
 from .lmi import abs_norm_bound
 from .spec import Certificate
 
 KAPPA_GRID = (0.9, 0.97, 0.99)
-XI_FACTORS = (1.2, 2.0, 4.0, 8.0)
-ZETA_FACTORS = (0.0, 0.5, 1.0)
+XI_FACTORS = (1.5, 3.0, 6.0, 12.0)
+ZETA_FACTORS = (0.0, 0.5)
 THETA_GRID = (0.1, 0.3, 0.5, 0.7, 0.9)
 NU_SLACK = 1e-3  # relative margin of the network condition (survives rounding to 6 digits)
 DENSE_NORM_MAX = 400
@@ -64,7 +64,7 @@ def coupling_norm(G: np.ndarray, cheap: bool = False) -> float:
 
 
 def _points(datas: list[LocalData], g: float, T: int, need_beta: bool) -> list[Point]:
-    xi0 = max(max((1.0 + d.pi0) * float(np.linalg.norm(d.D, 2)) ** 2 for d in datas), 1e-9)
+    xi0 = max(max(float(np.linalg.norm(d.D, 2)) ** 2 for d in datas), 1e-9)
     zeta0 = max(float(np.linalg.norm(d.D, 2) * np.linalg.norm(d.A, 2)) for d in datas)
     out = []
     for kh in KAPPA_GRID:
@@ -102,7 +102,7 @@ def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler
         progress(f"decomposed: scoring {len(points)} points × {len(classes)} classes (‖G_a‖ ≤ {g:.4g})")
     vals = np.concatenate(map_chunks(score_chunk, batches(datas), points, scheduler=scheduler), axis=0)
     total = vals.sum(axis=0) + np.array([_beta_term(p, g, beta2, 0.5) if need_beta else 0.0 for p in points])
-    solves = len(datas) * len(points)  # local SDP solves
+    solves = len(datas) * len(points) * len(PI_SCORE)  # local SDP solves
     if not np.isfinite(total).any():
         return Decomposed(classes, None, None, solves=solves, message=(
             f"M = {net.M}: no point of the decomposed grid is feasible for every class (‖G_a‖ = {g:.4g}); "
@@ -111,7 +111,7 @@ def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler
     if progress is not None:
         progress(f"decomposed: solving {len(classes)} classes at κ̂ = {pt.kappa_hat:g}, ξ = {pt.xi:.4g}, ζ = {pt.zeta:.4g}")
     sols = [s for chunk in map_chunks(solve_chunk, batches(datas), pt, scheduler=scheduler) for s in chunk]
-    solves += len(datas) * 9
+    solves += len(datas) * (len(PI_FACTORS) + 4)
     if any(s is None for s in sols):
         return Decomposed(classes, None, None, solves=solves, message=f"M = {net.M}: a local SDP failed at the chosen point")
     good = [s for s in sols if s is not None]

@@ -23,7 +23,8 @@ import scipy.sparse as sp
 from .lmi import loop_transform
 
 MARGIN = 1e-5  # strict margin of the local LMI (survives rounding the certificate to 6 digits)
-PI_FACTORS = (0.25, 0.5, 1.0, 2.0, 4.0)
+PI_FACTORS = (0.05, 0.1, 0.25, 0.5, 1.0, 2.0)  # π_i / π0_i tried at the chosen point
+PI_SCORE = (0.1, 0.4, 1.0)  # π_i / π0_i tried when scoring a point (each class takes its best)
 
 
 @dataclass(frozen=True)
@@ -219,7 +220,7 @@ def batches(datas: list[LocalData]) -> list[list[LocalData]]:
 
 
 def score_chunk(chunk: list[list[LocalData]], points: list[Point]) -> np.ndarray:
-    """Objective of every batch at every point (π = each class's start value); inf where some class is infeasible."""
+    """Objective of every batch at every point (each class's best π of π0 · PI_SCORE); inf where some class is infeasible."""
     out = np.zeros((len(chunk), len(points)))
     for i, batch in enumerate(chunk):
         for d in batch:
@@ -227,8 +228,9 @@ def score_chunk(chunk: list[list[LocalData]], points: list[Point]) -> np.ndarray
             for j, pt in enumerate(points):
                 if not math.isfinite(out[i, j]):
                     continue
-                sol = sdp.solve(pt, d.pi0, matrices=False)
-                out[i, j] += math.inf if sol is None else sol.value
+                vals = [sol.value for sol in (sdp.solve(pt, d.pi0 * f, matrices=False) for f in PI_SCORE)
+                        if sol is not None]
+                out[i, j] += min(vals, default=math.inf)
     return out
 
 
