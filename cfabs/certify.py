@@ -35,16 +35,23 @@ import numpy as np
 import scipy.linalg
 
 from .bound import BoundReport, bound, theorem_bound
+from .certify_decomposed import decomposed_search
 from .certify_exact import exact_summary, rounded_exact
 from .certify_gain import pattern_search
-from .certify_sdp import _Class, _classes, _effective_A, _Problem, gain_is_free
+from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free
 from .check import CheckReport, check
-from .errors import CertificateError, SpecError
+from .errors import CertificateError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .lmi import DEFAULT_TOL
 from .spec import Certificate, InputPoints, Network, Spec
 
 Status = Literal["certified", "infeasible", "inconclusive"]
+Method = Literal["joint", "decomposed", "auto"]
+
+#: auto: the joint SDP when its Con_1a has at most this many states and classes (its coordinate search
+#: over π_i grows with the classes), or when it reduces to eigenvalues
+JOINT_MAX_STATES = 40
+JOINT_MAX_CLASSES = 6
 
 KAPPA_GRID = (0.999, 0.995, 0.99, 0.97, 0.9, 0.8, 0.6)
 PI_GRID = (0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
@@ -414,11 +421,14 @@ class _Search:
 
 
 def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *, tol: float = DEFAULT_TOL,
-            reoptimise_all: bool = False, progress: Callable[[str], None] | None = None) -> CertifyResult:
+            reoptimise_all: bool = False, progress: Callable[[str], None] | None = None,
+            method: Method = "auto", scheduler: str | None = None) -> CertifyResult:
     """Find certificates for ``spec`` (``M: auto`` tries M = 1..max_M and keeps the smallest that works).
 
     Subsystems that already have a certificate keep it unless ``reoptimise_all``;
-    when every subsystem has one, the spec is only verified.
+    when every subsystem has one, the spec is only verified. ``method``: ``joint`` (one SDP with
+    ``Con_1a``, tightest), ``decomposed`` (local SDPs tied by a norm condition, :mod:`cfabs.certify_decomposed`;
+    on ``scheduler``, a dask.distributed address, when given) or ``auto`` (:func:`choose_method`).
 
     Returns
     -------
@@ -444,7 +454,10 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
         raise CertificateError("keeping the given certificates needs network.mu = 1 (certify absorbs the weights "
                                "into the certificates); pass --all to re-optimise every certificate")
     for M in Ms:
-        res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
+        if choose_method(spec, M, method, keep) == "decomposed":
+            res = certify_decomposed_M(spec, M, eps, T, tol=tol, scheduler=scheduler, progress=progress)
+        else:
+            res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress)
         total += res.solves
         if res.status == "certified":  # what is written: short decimals that hold exactly
             res = rounded_exact(res, spec, eps, T, tol)
@@ -459,6 +472,53 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     if spec.M == "auto":
         messages.append(f"no M in 1..{Ms[-1]} could be certified")
     return CertifyResult(status, last.M, messages=messages, solves=total)
+
+
+def choose_method(spec: Spec, M: int, method: Method, keep: bool) -> Literal["joint", "decomposed"]:
+    """``auto``: joint when Con_1a reduces to eigenvalues (one scalar class, normal G_a), has <= JOINT_MAX_STATES
+    states and <= JOINT_MAX_CLASSES classes, or when given certificates are kept; else decomposed."""
+    kept = keep and any(s.certificate is not None for s in spec.subsystems)
+    if method == "decomposed":
+        if kept:
+            raise UsageError("--method decomposed re-optimises every certificate; pass --all as well, or use "
+                             "--method joint to keep the given ones")
+        return "decomposed"
+    if method == "joint" or kept:
+        return "joint"
+    net = lift(spec, M=M)
+    classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
+                       [a.internal_grid.error("radius") for a in net.subsystems])
+    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_aux):
+        return "joint"
+    if sum(a.n for a in net.subsystems) <= JOINT_MAX_STATES and len(classes) <= JOINT_MAX_CLASSES:
+        return "joint"
+    return "decomposed"
+
+
+def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFAULT_TOL,
+                         scheduler: str | None = None, progress: Callable[[str], None] | None = None) -> CertifyResult:
+    """The decomposed search at a fixed M, verified by the independent :func:`cfabs.check.check` and bound."""
+    net = lift(spec, M=M)
+    messages: list[str] = []
+    solves = 0
+    for cheap in (False, True):  # ARPACK's ‖G_a‖ first; the cheap upper bound when its result fails check
+        found = decomposed_search(net, horizon, eps, scheduler=scheduler, cheap_norm=cheap, progress=progress)
+        solves += found.solves
+        certs = found.certificates
+        if certs is None:
+            return CertifyResult("infeasible", M, messages=[found.message], solves=solves)
+        candidate = _with_certificates(spec, net, found.classes, certs, found.mu_bar, M)
+        owner = {i: certs[k] for k, c in enumerate(found.classes) for i in c.members}
+        lifted = dataclasses.replace(net, spec=candidate, subsystems=[
+            dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
+        rep = check(candidate, tol=tol, lifted=lifted)
+        if rep.passed:  # the bound is computed by certify() from the rounded certificates (certify_exact)
+            names = net.subsystems
+            return CertifyResult("certified", M, {names[i].name: c for i, c in owner.items()}, mu_bar=found.mu_bar,
+                                 check=rep, scalars=found.scalars, solves=solves)
+        messages.append(f"M = {M}: the decomposed certificates fail the independent check"
+                        f"{' with the estimated ‖G_a‖' if not cheap else ''}")
+    return CertifyResult("infeasible", M, messages=messages, solves=solves)
 
 
 def _verify_only(spec: Spec, eps: float, T: int, tol: float) -> CertifyResult:
