@@ -431,7 +431,7 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     raw, branch = theorem_bound(V0, alpha_eps, const.psi, const.kappa, T)
     notes = [single_system_statement(rep, eps, T)] if is_single_system(rep) else []
     opened = open_exit_mdps(rep, mdps, on_the_fly_limit)
-    ex = exit_mass(rep, cells, T, progress=progress, opened=opened)
+    ex = None if opened is None else exit_mass(rep, cells, T, progress=progress, opened=opened)
     closed = _closed_loop(rep, cells, T, mdps, opened, policies, input, adversary)
     if ex is None:
         biggest = max(s.aux.mdp_entries() for s in rep.subsystems)
