@@ -38,13 +38,16 @@ def round_sig(x: float, digits: int, direction: int = 0) -> float:
 
 def round_certificate(c: Certificate, digits: int) -> Certificate:
     """Every entry of ``c`` to ``digits`` significant digits (κ̂ rounded up, below 1)."""
+    def req(X: np.ndarray) -> np.ndarray:
+        return np.vectorize(lambda v: round_sig(float(v), digits), otypes=[float])(np.asarray(X, dtype=float))
+
     def r(X: np.ndarray | None) -> np.ndarray | None:
-        return None if X is None else np.vectorize(lambda v: round_sig(float(v), digits), otypes=[float])(np.asarray(X, dtype=float))
+        return None if X is None else req(X)
 
     kh = round_sig(c.kappa_hat, digits, +1)
     if not kh < 1.0:
         kh = c.kappa_hat
-    return Certificate(Mtilde=r(c.Mtilde), K=r(c.K), kappa_hat=kh, pi=round_sig(c.pi, digits), X11=r(c.X11),
+    return Certificate(Mtilde=req(c.Mtilde), K=r(c.K), kappa_hat=kh, pi=round_sig(c.pi, digits), X11=r(c.X11),
                        X12=r(c.X12), X22=r(c.X22))
 
 

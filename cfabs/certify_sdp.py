@@ -22,6 +22,7 @@ from typing import Any
 import cvxpy as cp
 import numpy as np
 
+from .errors import InternalError
 from .lift import AuxSubsystem, LiftedNetwork
 from .lmi import loop_transform
 from .spec import Certificate
@@ -40,20 +41,21 @@ def schur_local_lmi(Mt: cp.Variable, N: cp.Variable, D: np.ndarray, E: np.ndarra
     """The symmetric block matrix above (``rhs`` is the RHS of the LMI, as cvxpy expression)."""
     n, p = D.shape
     q = 0 if E is None else E.shape[1]
+    E = np.zeros((n, 0)) if E is None else E  # only read where q > 0
     zn = np.zeros((n, n))
     blocks_R = [[zn, np.zeros((n, p))] + ([np.zeros((n, q))] if q else []),
                 [np.zeros((p, n)), D.T @ Mt @ D] + ([D.T @ Mt @ E] if q else [])]
     if q:
         blocks_R.append([np.zeros((q, n)), E.T @ Mt @ D, E.T @ Mt @ E])
     # only the diagonal blocks carry π: blkdiag(0, DᵀMD, EᵀME)
-    diag = cp.bmat([[blocks_R[i][j] if i == j else np.zeros((blocks_R[i][0].shape[0] if i else n,
+    diag = cp.bmat([[blocks_R[i][j] if i == j else np.zeros((blocks_R[i][0].shape[0] if i else n,  # type: ignore[attr-defined]
                                                               blocks_R[0][j].shape[1] if j else n))
                      for j in range(len(blocks_R))] for i in range(len(blocks_R))])
     Rp = rhs - pi * diag
-    W = cp.hstack([N, Mt @ D] + ([Mt @ E] if q else []))
-    V = cp.hstack([N, np.zeros((n, p))] + ([np.zeros((n, q))] if q else []))
+    W = cp.hstack([N, Mt @ D] + ([Mt @ E] if q else []))  # type: ignore[attr-defined]
+    V = cp.hstack([N, np.zeros((n, p))] + ([np.zeros((n, q))] if q else []))  # type: ignore[attr-defined]
     d = n + p + q
-    big = cp.bmat([[Rp, W.T, sqrt_pi * V.T],
+    big = cp.bmat([[Rp, W.T, sqrt_pi * V.T],  # type: ignore[attr-defined]
                    [W, Mt, zn],
                    [sqrt_pi * V, zn, Mt]])
     assert big.shape == (d + 2 * n, d + 2 * n)
@@ -117,8 +119,8 @@ class _Problem:
         self.classes = classes
         self.gains = gains
         self.fixed = fixed or {}
-        self.kappa_hat = cp.Parameter(nonneg=True, value=0.9)
-        self.one_plus_pi = [cp.Parameter(nonneg=True, value=2.0) for _ in classes]
+        self.kappa_hat: Any = cp.Parameter(nonneg=True, value=0.9)
+        self.one_plus_pi: list[Any] = [cp.Parameter(nonneg=True, value=2.0) for _ in classes]
         self.sqrt_pi = [cp.Parameter(nonneg=True, value=1.0) for _ in classes]
         self.scale = cp.Parameter(pos=True, value=1.0)  # M̃_i ⪰ c I: the overall scale (matters when β > 0)  # √π of the free-gain Schur form
         # objective weights (already multiplied by the Eq_25 branch-2 factors and normalised)
@@ -126,8 +128,8 @@ class _Problem:
         self.r_weight = [cp.Parameter(nonneg=True, value=0.0) for _ in classes]  # β_i² per member
         self.w_v = cp.Parameter(nonneg=True, value=1.0)
         self.beta_weight = cp.Parameter(nonneg=True, value=0.0)  # ‖β‖² / μ̄²
-        self.vars = []
-        cons = []
+        self.vars: list[dict[str, Any]] = []
+        cons: list[Any] = []
         obj_psi = 0
         obj_v = 0
         need_beta = any(c.beta > 0 for c in classes)
@@ -150,21 +152,23 @@ class _Problem:
             D = a.D
             opp = self.one_plus_pi[k]
             if a.nonlinear is None:
-                lhs = cp.bmat([[opp * (Acl.T @ Mt @ Acl), Acl.T @ Mt @ D],
+                lhs = cp.bmat([[opp * (Acl.T @ Mt @ Acl), Acl.T @ Mt @ D],  # type: ignore[attr-defined]
                                [D.T @ Mt @ Acl, opp * (D.T @ Mt @ D)]])
-                rhs = cp.bmat([[self.kappa_hat * Mt + X22, X12.T], [X12, X11]])
+                rhs = cp.bmat([[self.kappa_hat * Mt + X22, X12.T], [X12, X11]])  # type: ignore[attr-defined]
                 dim = n + p
             else:
                 E, F = a.nonlinear.E, a.nonlinear.F
+                if tau is None:
+                    raise InternalError("certify_sdp: a nonlinear class has no multiplier τ")
                 q = E.shape[1]
                 b_eff = loop_transform(a.A, a.nonlinear)[1]
                 two_b = 0.0 if math.isinf(b_eff) else 2.0 / b_eff
-                lhs = cp.bmat([
+                lhs = cp.bmat([  # type: ignore[attr-defined]
                     [opp * (Acl.T @ Mt @ Acl), Acl.T @ Mt @ D, Acl.T @ Mt @ E],
                     [D.T @ Mt @ Acl, opp * (D.T @ Mt @ D), D.T @ Mt @ E],
                     [E.T @ Mt @ Acl, E.T @ Mt @ D, opp * (E.T @ Mt @ E)],
                 ])
-                rhs = cp.bmat([
+                rhs = cp.bmat([  # type: ignore[attr-defined]
                     [self.kappa_hat * Mt + X22, X12.T, -tau * F.T],
                     [X12, X11, np.zeros((p, q))],
                     [-tau * F, np.zeros((q, p)), tau * two_b * np.eye(q)],
@@ -182,7 +186,7 @@ class _Problem:
                 cons.append(0.5 * (diff + diff.T) >> MARGIN * np.eye(dim))
             cons += [Mt >> self.scale * np.eye(n), Mt << t * np.eye(n)]
             obj_psi = obj_psi + self.psi_weight[k] * t
-            obj_v = obj_v + self.w_v * cp.trace(Mt @ c.ee)
+            obj_v = obj_v + self.w_v * cp.trace(Mt @ c.ee)  # type: ignore[attr-defined]
             r = None
             if need_beta and c.beta > 0:
                 r = cp.Variable(nonneg=True)
@@ -202,7 +206,7 @@ class _Problem:
             if need_beta:
                 s = self.s = cp.Variable(nonneg=True)
                 for _, re, im in pts:
-                    cons.append(cp.square(x1 * re + x2) + cp.square(x1 * im) <= s)
+                    cons.append(cp.square(x1 * re + x2) + cp.square(x1 * im) <= s)  # type: ignore[attr-defined]
                 obj_psi = obj_psi + self.beta_weight * s
         else:
             idx = [0] * net.N
@@ -222,7 +226,7 @@ class _Problem:
                 s = self.s = cp.Variable(nonneg=True)
                 C = G.T @ X11b + X12b.T  # n_tot x p_tot
                 ptot = G.shape[0]
-                cons.append(cp.bmat([[s * np.eye(ptot), C.T], [C, np.eye(ntot)]]) >> 0)
+                cons.append(cp.bmat([[s * np.eye(ptot), C.T], [C, np.eye(ntot)]]) >> 0)  # type: ignore[attr-defined]
                 obj_psi = obj_psi + self.beta_weight * s
         self.problem = cp.Problem(cp.Minimize(obj_psi + obj_v), cons)
 
@@ -231,7 +235,7 @@ class _Problem:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)  # "solution may be inaccurate": reported via the status
             try:
-                self.problem.solve(solver=cp.CLARABEL)
+                self.problem.solve(solver=cp.CLARABEL)  # type: ignore[no-untyped-call]
             except cp.error.SolverError:
                 return "solver_error"
         return self.problem.status
@@ -244,7 +248,10 @@ class _Problem:
                 continue
             v = self.vars[k]
             scale = 1.0 / float(v["tau"].value) if v["tau"] is not None else 1.0
-            sym = lambda X: 0.5 * (X + X.T)  # noqa: E731
+
+            def sym(X: np.ndarray) -> np.ndarray:
+                return 0.5 * (X + X.T)
+
             K = self.gains[k] if v.get("N") is None else recover_gain(
                 sym(np.asarray(v["Mt"].value)), np.asarray(v["N"].value), _effective_A(c.aux), c.aux.B)
             out.append(Certificate(
@@ -267,6 +274,6 @@ def _bdiag(blocks: list[Any], shapes: list[tuple[int, int]]) -> Any:
         for j in range(N):
             row.append(blocks[i] if i == j else np.zeros((shapes[i][0], shapes[j][1])))
         rows.append(row)
-    return cp.bmat(rows)
+    return cp.bmat(rows)  # type: ignore[attr-defined]
 
 

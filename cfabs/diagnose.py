@@ -85,16 +85,16 @@ def _local_gap(a: AuxSubsystem, kh: float, pi: float, Mt: Any, X11: Any, X12: An
         if b_eff == 0.0:
             nl = None
     if nl is None:
-        lhs = cp.bmat([[(1 + pi) * A.T @ Mt @ A, A.T @ Mt @ D], [D.T @ Mt @ A, (1 + pi) * D.T @ Mt @ D]])
-        rhs = cp.bmat([[kh * Mt + X22, X12.T], [X12, X11]])
+        lhs = cp.bmat([[(1 + pi) * A.T @ Mt @ A, A.T @ Mt @ D], [D.T @ Mt @ A, (1 + pi) * D.T @ Mt @ D]])  # type: ignore[attr-defined]
+        rhs = cp.bmat([[kh * Mt + X22, X12.T], [X12, X11]])  # type: ignore[attr-defined]
     else:
         E, F = nl.E, nl.F
         q, p = E.shape[1], D.shape[1]
         two_over_b = 0.0 if math.isinf(b_eff) else 2.0 / b_eff
-        lhs = cp.bmat([[(1 + pi) * A.T @ Mt @ A, A.T @ Mt @ D, A.T @ Mt @ E],
+        lhs = cp.bmat([[(1 + pi) * A.T @ Mt @ A, A.T @ Mt @ D, A.T @ Mt @ E],  # type: ignore[attr-defined]
                        [D.T @ Mt @ A, (1 + pi) * D.T @ Mt @ D, D.T @ Mt @ E],
                        [E.T @ Mt @ A, E.T @ Mt @ D, (1 + pi) * E.T @ Mt @ E]])
-        rhs = cp.bmat([[kh * Mt + X22, X12.T, -tau * F.T], [X12, X11, np.zeros((p, q))],
+        rhs = cp.bmat([[kh * Mt + X22, X12.T, -tau * F.T], [X12, X11, np.zeros((p, q))],  # type: ignore[attr-defined]
                        [-tau * F, np.zeros((q, p)), tau * two_over_b * np.eye(q)]])
     gap = lhs - rhs
     return (gap + gap.T) / 2
@@ -104,6 +104,7 @@ def _slacks(net: LiftedNetwork, kh: float, pi: float) -> list[float] | None:
     """Smallest s_i ≥ 0 with LHS_i − RHS_i ⪯ s_i I for all i and ``Con_1a`` (μ = 1, M̃_i ⪰ I, K_i = 0); None if unsolved."""
     import cvxpy as cp
 
+    s: list[Any]  # cvxpy Variables
     cons, s, X11s, X12s, X22s = [], [], [], [], []
     for a in net.subsystems:
         n, p = a.A.shape[0], a.D.shape[1]
@@ -116,13 +117,13 @@ def _slacks(net: LiftedNetwork, kh: float, pi: float) -> list[float] | None:
         X12s.append(X12)
         X22s.append(X22)
     G = net.G_aux
-    X11, X22 = cp.bmat(_diag(X11s)), cp.bmat(_diag(X22s))
-    X12 = cp.bmat(_diag(X12s))
+    X11, X22 = cp.bmat(_diag(X11s)), cp.bmat(_diag(X22s))  # type: ignore[attr-defined]
+    X12 = cp.bmat(_diag(X12s))  # type: ignore[attr-defined]
     S = G.T @ X11 @ G + G.T @ X12 + X12.T @ G + X22
     cons.append((S + S.T) / 2 << 0)
-    prob = cp.Problem(cp.Minimize(cp.sum(cp.hstack(s))), cons)
+    prob = cp.Problem(cp.Minimize(cp.sum(cp.hstack(s))), cons)  # type: ignore[attr-defined]
     try:
-        prob.solve(solver=cp.CLARABEL)
+        prob.solve(solver=cp.CLARABEL)  # type: ignore[no-untyped-call]
     except cp.SolverError:
         return None
     if prob.status != "optimal":

@@ -23,6 +23,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from .errors import InternalError
 from .lmi import local_key
 from .spec import Certificate, Nonlinear
 
@@ -273,6 +274,13 @@ def dense_network_lmi(G: RMatrix, certs: list[Certificate], mu: np.ndarray, read
     return decide(_scale(Fraction(-1), S))
 
 
+def _network_blocks(c: Certificate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(X11, X12, X22) of ``c``; the spec loader fills them in for every subsystem, so None is a bug."""
+    if c.X11 is None or c.X12 is None or c.X22 is None:
+        raise InternalError("a certificate reached the network check without X11, X12, X22 (the spec loader sets them)")
+    return c.X11, c.X12, c.X22
+
+
 def _reduced_network(net: Any, certs: list[Certificate], mu: np.ndarray, reading: Reading) -> ExactOutcome | None:
     """Exact reduction for identical scalar subsystems and G_a = d I + o (J − I).
 
@@ -282,11 +290,15 @@ def _reduced_network(net: Any, certs: list[Certificate], mu: np.ndarray, reading
     """
     G = np.asarray(net.G_aux, dtype=float)
     N = len(certs)
-    if N < 2 or G.shape != (N, N) or any(c.X11.shape != (1, 1) or c.X22.shape != (1, 1) for c in certs):
+    if N < 2 or G.shape != (N, N):
+        return None
+    xs = [_network_blocks(c) for c in certs]
+    if any(X11.shape != (1, 1) or X22.shape != (1, 1) for X11, _, X22 in xs):
         return None
     ref = certs[0]
-    if any(not (np.array_equal(c.X11, ref.X11) and np.array_equal(c.X12, ref.X12) and np.array_equal(c.X22, ref.X22))
-           for c in certs) or not np.all(np.asarray(mu) == mu[0]):
+    r11, r12, r22 = xs[0]
+    if any(not (np.array_equal(X11, r11) and np.array_equal(X12, r12) and np.array_equal(X22, r22))
+           for X11, X12, X22 in xs) or not np.all(np.asarray(mu) == mu[0]):
         return None
     d = G[0, 0]
     o = G[0, 1]

@@ -18,6 +18,7 @@ import qdldl
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from .errors import InternalError
 from .spec import Certificate
 
 
@@ -39,12 +40,18 @@ def block_diag_sparse(blocks: list[np.ndarray], mu: np.ndarray) -> sp.csr_matrix
     return sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))), shape=(r0, c0))
 
 
+def _block(X: np.ndarray | None) -> np.ndarray:
+    if X is None:  # the spec loader sets X11, X12, X22 for every subsystem
+        raise InternalError("a certificate reached the sparse network check without X11, X12, X22")
+    return X
+
+
 def network_matrix_sparse(G: np.ndarray | sp.spmatrix, certs: list[Certificate], mu: np.ndarray) -> sp.csc_matrix:
     """The ``Con_1a`` matrix [G_a; I]ᵀ X_cmp [G_a; I] as a symmetric sparse matrix."""
     Gs = sp.csr_matrix(G)
-    X11 = block_diag_sparse([c.X11 for c in certs], mu)
-    X12 = block_diag_sparse([c.X12 for c in certs], mu)
-    X22 = block_diag_sparse([c.X22 for c in certs], mu)
+    X11 = block_diag_sparse([_block(c.X11) for c in certs], mu)
+    X12 = block_diag_sparse([_block(c.X12) for c in certs], mu)
+    X22 = block_diag_sparse([_block(c.X22) for c in certs], mu)
     S = Gs.T @ X11 @ Gs + Gs.T @ X12 + X12.T @ Gs + X22
     return sp.csc_matrix(0.5 * (S + S.T))
 

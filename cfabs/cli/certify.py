@@ -8,12 +8,14 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from ..check import check
-from ..errors import CertificateError, UsageError
+from ..errors import CertificateError, InternalError, UsageError
 from ..spec import load_spec, write_spec_atomic
 from .outcome import Outcome
 from .render import StderrProgress, fmt_num, print_json, stdout_console, styled
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from ..certify import CertifyResult
 
 
@@ -70,7 +72,7 @@ def run(
     return Outcome.of(result.status == "certified")
 
 
-def render(result: CertifyResult, written: Path | None, console) -> None:
+def render(result: CertifyResult, written: Path | None, console: Console) -> None:
     console.print(f"certify: {styled('holds' if result.status == 'certified' else 'fails')} — {result.status}, "
                   f"M = {result.M}, {result.solves} SDP solves")
     for m in result.messages:
@@ -78,6 +80,9 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
     if result.status != "certified":
         return
     b = result.bound
+    rep = result.check
+    if b is None or rep is None or rep.compositional_lmi is None:
+        raise InternalError("certify: a certified result without its bound or check report")
     sc = result.scalars
     if sc.get("method") == "decomposed":
         console.print(f"  decomposed: {sc.get('classes')} local SDPs, ‖G_a‖ ≤ {fmt_num(sc.get('coupling_norm'))}, "
@@ -87,7 +92,6 @@ def render(result: CertifyResult, written: Path | None, console) -> None:
         console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))}, π = {{{pis}}}, μ̄ = {fmt_num(sc.get('mu_bar'))}, "
                       f"gains: {sc.get('gains')}, scale: {fmt_num(sc.get('scale', 1.0))}, "
                       f"reduced network LMI: {sc.get('reduced_network_lmi')}")
-    rep = result.check
     local = [s.local_lmi.margin for s in rep.subsystems if s.local_lmi is not None]
     console.print(f"  smallest local margin {fmt_num(min(local))}, compositional margin {fmt_num(rep.compositional_lmi.margin)}")
     ex = sc.get("exact", {})
