@@ -40,7 +40,7 @@ from .certify_exact import exact_summary, rounded_exact
 from .certify_gain import pattern_search
 from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free
 from .check import CheckReport, check
-from .errors import CertificateError, SpecError, UsageError
+from .errors import CertificateError, InternalError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
 from .lmi import DEFAULT_TOL
 from .spec import Certificate, InputPoints, Network, Spec
@@ -72,7 +72,7 @@ class CertifyResult:
     messages: list[str] = field(default_factory=list)
     solves: int = 0
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         b = self.bound
         out = {"status": self.status, "M": self.M, "mu_bar": self.mu_bar, "scalars": self.scalars,
                "messages": self.messages, "solves": self.solves,
@@ -166,25 +166,27 @@ def certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFA
     saw_inaccurate = False
     searches: dict[float, _Search] = {}
 
-    def run(t: float, gains: list[np.ndarray], label: str, warm: dict | None) -> float:
+    def run(t: float, gains: list[np.ndarray | None], label: str, warm: dict[str, Any] | None) -> float:
         nonlocal best, solves, saw_inaccurate
         search = searches[t] = _Search(spec, net, classes, gains, fixed, free, M, eps, horizon, tol, rounds, progress,
                                        label)
         res = search.run() if warm is None else search.polish(warm)
         solves += search.solves
         saw_inaccurate |= search.saw_inaccurate
-        if res is not None and (best is None or res.bound.raw_bound < best.bound.raw_bound):
+        if res is not None and (best is None or _raw_bound(res) < _raw_bound(best)):
             best = res
-        return math.inf if res is None else res.bound.raw_bound
+        return math.inf if res is None else _raw_bound(res)
 
     labels = ("zero", "sdp" if any(sdp_gain) else "lqr")
     known = {float(t): run(float(t), gains, label, None) for t, label, gains in zip((0, 1), labels, gain_sets)}
     if len(gain_sets) == 2 and not fixed and best is not None and not any(sdp_gain):  # K = t K_lqr
         warm = searches[min(known, key=lambda t: known[t])].best_state
         lqr = gain_sets[1]
-        t = pattern_search(lambda t: run(t, [t * g for g in lqr], f"{t:g}·lqr", warm), known)
+        if any(g is None for g in lqr):
+            raise InternalError("certify: the LQR gain set has a missing gain")
+        t = pattern_search(lambda t: run(t, [t * g for g in lqr if g is not None], f"{t:g}·lqr", warm), known)
         if t not in (0.0, 1.0):  # the full scalar search at the best scale
-            run(-t, [t * g for g in lqr], f"{t:g}·lqr", None)
+            run(-t, [t * g for g in lqr if g is not None], f"{t:g}·lqr", None)
     if best is not None:
         best.solves = solves
         return best
@@ -194,10 +196,16 @@ def certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFA
     return CertifyResult(status, M, messages=[msg], solves=solves)
 
 
+def _raw_bound(res: CertifyResult) -> float:
+    if res.bound is None:
+        raise InternalError("certify: a search result without its bound")
+    return res.bound.raw_bound
+
+
 class _Search:
     """Coordinate search over (κ̂, π_i, θ = μ̄/(1 − κ̂)) for one choice of gains."""
 
-    def __init__(self, spec: Spec, net: LiftedNetwork, classes: list[_Class], gains: list[np.ndarray],
+    def __init__(self, spec: Spec, net: LiftedNetwork, classes: list[_Class], gains: list[np.ndarray | None],
                  fixed: dict[int, Certificate], free: list[int], M: int, eps: float, horizon: int, tol: float,
                  rounds: int, progress: Callable[[str], None] | None, label: str):
         self.spec, self.net, self.classes, self.gains = spec, net, classes, gains
@@ -210,14 +218,14 @@ class _Search:
         self.nonlinear = [c.aux.nonlinear is not None for c in classes]
         self.norms = [0.0 if g is None else float(np.linalg.norm(_effective_A(c.aux) + c.aux.B @ g, 2))
                       for c, g in zip(classes, gains)]
-        self.cache: dict[tuple, tuple[float, CertifyResult | None]] = {}
+        self.cache: dict[tuple[Any, ...], tuple[float, CertifyResult | None]] = {}
         self.best_val = math.inf
         self.best_res: CertifyResult | None = None
         self.solves = 0
         self.saw_inaccurate = False
-        self.best_state: dict = self.start(0.99, 0.5)
+        self.best_state: dict[str, Any] = self.start(0.99, 0.5)
 
-    def evaluate(self, st: dict) -> tuple[float, CertifyResult | None]:
+    def evaluate(self, st: dict[str, Any]) -> tuple[float, CertifyResult | None]:
         """Solve the SDP at scalars ``st``; verify independently; the verified bound (inf if none)."""
         prob, classes = self.prob, self.classes
         kh = st["kappa"]
@@ -226,13 +234,13 @@ class _Search:
         if mu_bar is not None and mu_bar >= 1.0:
             return math.inf, None
         prob.scale.value = c
-        kappa = (1.0 - mu_bar) * (1.0 - kh) if self.need_beta else (1.0 - kh)
+        kappa = (1.0 - mu_bar) * (1.0 - kh) if mu_bar is not None else (1.0 - kh)  # None iff not need_beta
         decay = (1.0 - kappa) ** self.horizon
         w_psi = (1.0 - decay) / kappa
         pw = [w_psi * (1.0 + (3.0 if self.nonlinear[k] else 2.0) / st["pi"][k]) * c.q ** 2 * len(c.members)
               for k, c in enumerate(classes)]
         rw = [w_psi * c.beta ** 2 * len(c.members) for c in classes]
-        bw = w_psi * self.beta2 / mu_bar ** 2 if self.need_beta else 0.0
+        bw = w_psi * self.beta2 / mu_bar ** 2 if mu_bar is not None else 0.0
         scale = max(pw + rw + [bw, decay * max(float(np.abs(c.ee).max()) for c in classes), 1e-300])
         prob.kappa_hat.value = kh
         for k in range(len(classes)):
@@ -275,7 +283,7 @@ class _Search:
             self.best_val, self.best_res = br.raw_bound, res
         return br.raw_bound, res
 
-    def predicted_bound(self, certs: list[Certificate], st: dict, mu_bar: float | None, kappa: float) -> float:
+    def predicted_bound(self, certs: list[Certificate], st: dict[str, Any], mu_bar: float | None, kappa: float) -> float:
         """Screening estimate of the bound from the SDP solution (the final answer is always verified)."""
         lam = [np.linalg.eigvalsh(c.Mtilde) for c in certs]
         alpha = min(float(v[0]) for v in lam)
@@ -288,8 +296,13 @@ class _Search:
             psi += coef * float(v[-1]) * c.q ** 2 * len(c.members)
             V0 += float(np.trace(certs[k].Mtilde @ c.ee))
             if self.need_beta and c.beta > 0:
-                psi += max(0.0, float(np.linalg.eigvalsh(certs[k].X11)[-1])) * c.beta ** 2 * len(c.members)
+                X11 = certs[k].X11
+                if X11 is None:
+                    raise InternalError("certify: an SDP certificate without X11")
+                psi += max(0.0, float(np.linalg.eigvalsh(X11)[-1])) * c.beta ** 2 * len(c.members)
         if self.need_beta:
+            if mu_bar is None:
+                raise InternalError("certify: predicted_bound with β > 0 needs μ̄")
             s_val = self.prob.s.value if self.prob.s is not None else None
             if s_val is None:
                 return math.inf
@@ -297,7 +310,7 @@ class _Search:
             psi += self.beta2 * float(s_val) / mu_bar ** 2
         return theorem_bound(V0, alpha * self.eps ** 2, psi, kappa, self.horizon)[0]
 
-    def score(self, st: dict) -> tuple[float, CertifyResult | None]:
+    def score(self, st: dict[str, Any]) -> tuple[float, CertifyResult | None]:
         key = (round(st["kappa"], 12), tuple(round(x, 12) for x in st["pi"]), round(st["theta"], 12),
                round(st.get("scale", 1.0), 12))
         if key not in self.cache:
@@ -308,18 +321,18 @@ class _Search:
                               f"bound {'infeasible' if math.isinf(val) else f'{val:.4g}'}")
         return self.cache[key]
 
-    def start(self, kh: float, shrink: float) -> dict:
+    def start(self, kh: float, shrink: float) -> dict[str, Any]:
         """(1 + π)‖Ã + BK‖² < κ̂ is necessary when the coupling is weak: start well inside it."""
         pis = [float(np.clip(shrink * (kh / max(nrm, 1e-6) ** 2 - 1.0), 1e-3, 8.0)) for nrm in self.norms]
         return {"kappa": kh, "pi": pis, "theta": 0.5}
 
-    def inner(self, kh: float, pis: list[float], theta: float) -> tuple[float, CertifyResult | None, dict]:
+    def inner(self, kh: float, pis: list[float], theta: float) -> tuple[float, CertifyResult | None, dict[str, Any]]:
         """Coordinate search over the free π_i (and θ) for a fixed κ̂."""
-        state = {"kappa": kh, "pi": list(pis), "theta": theta}
+        state: dict[str, Any] = {"kappa": kh, "pi": list(pis), "theta": theta}
         val, res = self.score(state)
         if math.isinf(val):  # infeasible start: shrink every π towards the feasible side
             for shrink in (0.5, 0.2, 0.05, 0.01):
-                st = {"kappa": kh, "pi": [max(1e-3, x * shrink) for x in pis], "theta": theta}
+                st: dict[str, Any] = {"kappa": kh, "pi": [max(1e-3, x * shrink) for x in pis], "theta": theta}
                 val, res = self.score(st)
                 if not math.isinf(val):
                     state = st
@@ -376,7 +389,7 @@ class _Search:
             self.best_state = self.scale_search(self.best_state)
         return self.best_res
 
-    def scale_search(self, state: dict) -> dict:
+    def scale_search(self, state: dict[str, Any]) -> dict[str, Any]:
         """The overall scale c (M̃_i ⪰ c I, μ̄ = θ c (1 − κ̂)): ψ_β/α is not scale-invariant (docs §5)."""
         val = self.score(state)[0]
         for c in (2.0, 4.0, 8.0, 16.0, 32.0, 64.0):
@@ -391,7 +404,7 @@ class _Search:
                 break
         return state
 
-    def refine(self, state: dict, val: float, steps: int = 4) -> dict:
+    def refine(self, state: dict[str, Any], val: float, steps: int = 4) -> dict[str, Any]:
         """Bisection of each π_i (and θ) between its best value and the neighbours ×0.95, ×1.05 that lost."""
         for k in list(self.free) + ([None] if self.need_beta else []):
             for out in (1.05, 0.95):
@@ -411,7 +424,7 @@ class _Search:
                         hi = mid
         return state
 
-    def polish(self, state: dict) -> CertifyResult | None:
+    def polish(self, state: dict[str, Any]) -> CertifyResult | None:
         """Short search warm-started from ``state``: κ̂ of ``state`` and two neighbours on the 1 − κ̂ scale."""
         for f in (1.0, 0.8, 1.25):
             kh = 1.0 - (1.0 - state["kappa"]) * f
@@ -529,7 +542,11 @@ def _verify_only(spec: Spec, eps: float, T: int, tol: float) -> CertifyResult:
             "every subsystem already has a certificate and they do not all hold (in floating point or exactly); "
             "pass --all to re-optimise them"])
     br = bound(spec, eps, T, report=rep, on_the_fly_limit=0)
-    certs = {s.name: s.certificate for s in spec.subsystems}
+    certs: dict[str, Certificate] = {}
+    for s in spec.subsystems:
+        if s.certificate is None:
+            raise InternalError(f"certify: subsystem {s.name} has no certificate after a passing check")
+        certs[s.name] = s.certificate
     return CertifyResult("certified", M, certs, mu_bar=spec.mu_bar, bound=br, check=rep,
                          scalars={"exact": exact_summary(rep)}, messages=["every subsystem already has a certificate; verified them"])
 
