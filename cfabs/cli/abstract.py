@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, TypedDict
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskProgressColumn, TextColumn, TimeRemainingColumn
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TaskProgressColumn, TextColumn, TimeRemainingColumn
 
 from ..errors import AbstractionError
 from ..lift import lift
@@ -19,7 +19,16 @@ from .parse import check_count, check_number, parse_size
 from .render import fit_table, print_json, stdout_console
 
 if TYPE_CHECKING:
+    from rich.console import Console
+
     from ..store.sizing import AbstractionPlan
+
+
+class _ProgressState(TypedDict, total=False):
+    """The progress bar's task and its start time, set on the first progress report."""
+
+    task: TaskID
+    t0: float
 
 
 def run(
@@ -73,11 +82,11 @@ def run(
         check_plan(plan, max_entries=int(max_entries), out=out)
         console.print(f"  dry run: nothing written; `cfabs abstract {spec} --out {out}"
                       + (f" --format {format}" if format != DEFAULT_FORMAT else "") + "` would build it")
-        return
+        return None
     progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(),
                         MofNCompleteColumn(), TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
                         console=console, transient=False, disable=json_out)
-    state: dict = {}
+    state: _ProgressState = {}
 
     def on_plan(plan: AbstractionPlan) -> None:
         if not json_out:
@@ -99,7 +108,7 @@ def run(
     m = result.manifest
     if json_out:
         print_json({**result.plan.to_dict(), "out": str(out), "manifest": m})
-        return
+        return None
     console.print(f"  wrote {out}/ ({fmt_bytes(m['bytes'])}, {m['entries']:.4g} probabilities in {result.seconds:.1f} s, "
                   f"{m['entries'] / max(result.seconds, 1e-9):.3g}/s)")
     eb = max((s["error_bound"] for s in m["subsystems"]), default=0.0)
@@ -108,6 +117,7 @@ def run(
     trunc = max((s["truncation"] for s in m["subsystems"]), default=0.0)
     if trunc > 0:
         console.print(f"  [yellow]note:[/yellow] the cutoff moved at most {trunc:.3g} probability per row into the sink")
+    return None
 
 
 def _now() -> float:
@@ -116,7 +126,7 @@ def _now() -> float:
     return time.perf_counter()
 
 
-def render_plan(plan: AbstractionPlan, console) -> None:
+def render_plan(plan: AbstractionPlan, console: Console) -> None:
     """Per-subsystem sizes (entries, bytes), the monolithic size (Table 1 columns) and the peak estimate."""
     lifted = plan.lifted
     columns = [("subsystem", "left", 0), ("n_x·n_w·n_u", "right", 2), ("entries", "right", 0), ("dense", "right", 0),

@@ -22,7 +22,7 @@ def run(
     net = lift(load_spec(spec), M=M)
     if json_out:
         print_json(net.to_dict())
-        return
+        return None
     console = stdout_console()
     columns = [("subsystem", "left", 0), ("Ã", "left", 0), ("B", "left", 2), ("D̃", "left", 1), ("Σ", "left", 3),
                ("W̃", "left", 0), ("n_x", "right", 0), ("n_u", "right", 0), ("n_w", "right", 0), ("entries", "right", 0)]
@@ -42,3 +42,4 @@ def run(
     console.print(f"  G_a: {fmt_matrix(net.G_aux, max_entries=16)}  (nonzeros: {int((net.G_aux != 0).sum()):,})")
     total = sum(a.mdp_entries() for a in net.subsystems)
     console.print(f"  compositional MDP entries: {fmt_count(total)};  monolithic MDP entries: 10^{net.monolithic_entries_log10():.2f}")
+    return None

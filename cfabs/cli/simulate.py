@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
@@ -14,6 +15,7 @@ from .render import fit_table, fmt_num, print_json, stdout_console
 
 if TYPE_CHECKING:
     from ..simulate import SimulationReport
+    from ..store.policies import Policy
 
 
 def run(
@@ -41,8 +43,8 @@ def run(
     """
     from ..plot import plot_simulation
     from ..simulate import simulate
-    from ..store import load_abstraction
     from ..store.policies import load_policies
+    from ..store.read import load_abstraction
 
     if policies is not None and input_ is not None:
         raise typer.BadParameter("give either --policies or --input, not both", param_hint="--input")
@@ -51,13 +53,15 @@ def run(
     if mdps is not None and not mdps.is_dir():
         raise typer.BadParameter(f"{mdps} is not a directory", param_hint="--mdps")
     check_number(eps, "--eps")
+    mdps_in: Path | Mapping[str, Any] | None = mdps
+    policies_in: Path | Mapping[str, Policy] | None = policies
     if no_verify:  # mappings: simulate() takes them as given, without the digest checks
         if mdps is not None:
             warn_unverified(mdps)
-            mdps = load_abstraction(mdps, verify=False)  # type: ignore[assignment]
+            mdps_in = load_abstraction(mdps, verify=False)
         if policies is not None:
             warn_unverified(policies)
-            policies = load_policies(policies, verify=False)[0]  # type: ignore[assignment]
+            policies_in = load_policies(policies, verify=False)[0]
     fixed = None
     if input_ is not None:
         try:
@@ -67,7 +71,7 @@ def run(
         if not fixed:
             raise typer.BadParameter("expected at least one number", param_hint="--input")
     s = load_spec(spec)
-    rep = simulate(s, runs=runs, seed=seed, eps=eps, horizon=horizon, mdps=mdps, policies=policies, input=fixed)
+    rep = simulate(s, runs=runs, seed=seed, eps=eps, horizon=horizon, mdps=mdps_in, policies=policies_in, input=fixed)
     if plot is not None:
         plot_simulation(rep, plot)
     if json_out:

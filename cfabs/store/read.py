@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
 from ..dp import stream_q_values, worst_case_exit
-from ..errors import AbstractionError, DataError
+from ..errors import AbstractionError, DataError, InternalError
 from ..grid import BoxGrid, InternalGrid
 from ..lift import AuxSubsystem
 from ..mdp import KernelPlan, make_plan, single_transition
@@ -20,9 +21,25 @@ from .npyio import NpyFile, plan_from_arrays
 from .sizing import check_format, storage_format
 from .workers import sparse_pieces
 
+Array = np.ndarray | NpyFile  # an array in memory or an .npy file read with pread
+
+
+class Backend(Protocol):
+    """What :class:`SubsystemMDP` reads through: rows of ``P`` and single transitions (``q_values`` optional)."""
+
+    def rows(self, xs: int, xe: int) -> np.ndarray: ...
+
+    def transition(self, ix: int, iw: int, iu: int) -> np.ndarray: ...
+
+
+def _shape4(shape: Sequence[int]) -> tuple[int, int, int, int]:
+    """``(n_x, n_w, n_u, n_x + 1)`` as ints."""
+    nx, nw, nu, nxp = (int(v) for v in shape)
+    return nx, nw, nu, nxp
+
 
 class LatticeBackend:
-    def __init__(self, plan: KernelPlan, arrays: list[tuple[object, object]]):
+    def __init__(self, plan: KernelPlan, arrays: Sequence[tuple[Array, Array]]):
         self.plan, self.arrays = plan, arrays  # arrays: per axis (C, S) as ndarray or NpyFile
 
     def _lat(self, ix: int) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -30,8 +47,12 @@ class LatticeBackend:
         for a, (C, S) in zip(self.plan.axes, self.arrays):
             r = ix if a.x_outer else 0
             if isinstance(C, NpyFile):
+                if not isinstance(S, NpyFile):
+                    raise InternalError("a lattice axis holds C in a file but S in memory")
                 out.append((C.read(r, r + 1)[0], S.read(r, r + 1)[0]))
             else:
+                if isinstance(S, NpyFile):
+                    raise InternalError("a lattice axis holds C in memory but S in a file")
                 out.append((C[r], S[r]))
         return out
 
@@ -52,7 +73,9 @@ class LatticeBackend:
         N, Q = a.count, a.Q
         v, v_sink = np.asarray(v_ext[:N], dtype=float), float(v_ext[N])
         out = np.empty((nx, nw, nu))
-        current, ql, Sf = None, None, None
+        current: int | None = None
+        ql: np.ndarray | None = None
+        Sf: np.ndarray | None = None
         for ix in range(nx):
             r = ix if a.x_outer else 0
             if r != current:
@@ -64,6 +87,8 @@ class LatticeBackend:
                 ql = correlate(A.reshape(T, Q), v[:, None], mode="valid").reshape(-1)
                 Sf = np.ascontiguousarray(S, dtype=float).reshape(-1)
                 current = r
+            if ql is None or Sf is None:
+                raise InternalError("lattice correlation not computed before its first row")
             out[ix] = ql[a.positions(ix)] + v_sink * Sf[a.positions(ix, a.span + 1)]
         return out
 
@@ -80,7 +105,7 @@ class LatticeBackend:
 
 
 class DenseBackend:
-    def __init__(self, P: np.ndarray | NpyFile):
+    def __init__(self, P: Array):
         self.P = P
 
     def rows(self, xs: int, xe: int) -> np.ndarray:
@@ -93,7 +118,8 @@ class DenseBackend:
             off = f.offset + (((ix * nw) + iw) * nu + iu) * nxp * 8
             out = np.empty(nxp)
             with open(f.path, "rb", buffering=0) as fh:
-                os.preadv(fh.fileno(), [memoryview(out).cast("B")], off)
+                # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12 (python_version is 3.11)
+                os.preadv(fh.fileno(), [memoryview(out).cast("B")], off)  # type: ignore[arg-type]
             return out
         return np.array(self.P[ix, iw, iu])
 
@@ -101,11 +127,11 @@ class DenseBackend:
 class CSRBackend:
     """CSR rows (x, w, u) -> columns x' (sink last); arrays in memory or in .npy files."""
 
-    def __init__(self, shape: tuple[int, int, int, int], indptr, indices, data):
+    def __init__(self, shape: tuple[int, int, int, int], indptr: Array, indices: Array, data: Array):
         self.shape, self.indptr, self.indices, self.data = shape, indptr, indices, data
 
     @staticmethod
-    def _get(a, s: int, e: int) -> np.ndarray:
+    def _get(a: Array, s: int, e: int) -> np.ndarray:
         return a.read(s, e) if isinstance(a, NpyFile) else np.asarray(a[s:e])
 
     def rows(self, xs: int, xe: int) -> np.ndarray:
@@ -164,9 +190,9 @@ class SubsystemMDP:
     """
 
     def __init__(self, name: str, fmt: str, shape: tuple[int, int, int, int], state_grid: BoxGrid,
-                 internal_grid: InternalGrid, inputs: np.ndarray, backend, truncation: float = 0.0,
+                 internal_grid: InternalGrid, inputs: np.ndarray, backend: Backend, truncation: float = 0.0,
                  error_bound: float = 0.0, noise_cov: np.ndarray | None = None):
-        self.name, self.format, self.shape = name, fmt, tuple(int(s) for s in shape)
+        self.name, self.format, self.shape = name, fmt, _shape4(shape)
         self.state_grid, self.internal_grid, self.inputs = state_grid, internal_grid, np.asarray(inputs, dtype=float)
         self._backend = backend
         self.truncation, self.error_bound = float(truncation), float(error_bound)
@@ -242,8 +268,11 @@ def build_abstraction(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, cutoff
     format = storage_format(plan, format)
     nx = plan.shape[0]
     trunc = 0.0
+    backend: Backend
     if format == "lattice":
-        arrays = []
+        if not isinstance(plan, KernelPlan):
+            raise InternalError(f"storage format lattice chosen for a {type(plan).__name__}")
+        arrays: list[tuple[Array, Array]] = []
         for a in plan.axes:
             lats = [a.lattice(ix) for ix in (range(nx) if a.x_outer else range(1))]
             arrays.append((np.stack([c for c, _ in lats]), np.stack([s for _, s in lats])))
@@ -262,13 +291,13 @@ def build_abstraction(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, cutoff
 class Abstraction(Mapping[str, SubsystemMDP]):
     """A loaded output directory: subsystem name -> :class:`SubsystemMDP`; ``.manifest`` holds the JSON."""
 
-    def __init__(self, path: Path, manifest: dict, subs: dict[str, SubsystemMDP], verified: bool = False):
+    def __init__(self, path: Path, manifest: dict[str, Any], subs: dict[str, SubsystemMDP], verified: bool = False):
         self.path, self.manifest, self._subs, self.verified = path, manifest, subs, verified
 
     def __getitem__(self, k: str) -> SubsystemMDP:
         return self._subs[k]
 
-    def __iter__(self):
+    def __iter__(self) -> Iterator[str]:
         return iter(self._subs)
 
     def __len__(self) -> int:
@@ -303,11 +332,11 @@ def load_abstraction(path: str | Path, *, verify: bool = True) -> Abstraction:
         direct = {f for s in man.subsystems if s.io == "direct" for f in s.files}  # not in the page cache
         for f, p in paths.items():
             verify_file(p, man.digests[f].model_dump(), direct=f in direct)
-    backends: dict[str, object] = {}
+    backends: dict[str, Backend] = {}
     subs: dict[str, SubsystemMDP] = {}
     for s in man.subsystems:
         if s.group not in backends:
-            backends[s.group] = _backend(s.format, tuple(s.shape), [paths[f] for f in s.files], len(s.state_grid.counts))
+            backends[s.group] = _backend(s.format, _shape4(s.shape), [paths[f] for f in s.files], len(s.state_grid.counts))
         sg, ig = s.state_grid, s.internal_grid
         state_grid = BoxGrid(lo=np.array(sg.lo, dtype=float), widths=np.array(sg.widths, dtype=float),
                              counts=np.array(sg.counts, dtype=np.int64))
@@ -315,13 +344,13 @@ def load_abstraction(path: str | Path, *, verify: bool = True) -> Abstraction:
                                      counts=np.array(ig.counts, dtype=np.int64), errors=np.zeros(len(ig.counts)),
                                      exact=bool(ig.exact))
         inputs = np.array(s.inputs, dtype=float).reshape(len(s.inputs), s.input_dim)
-        subs[s.name] = SubsystemMDP(s.name, s.format, tuple(s.shape), state_grid, internal_grid, inputs,
+        subs[s.name] = SubsystemMDP(s.name, s.format, _shape4(s.shape), state_grid, internal_grid, inputs,
                                     backends[s.group], truncation=s.truncation, error_bound=s.error_bound,
                                     noise_cov=np.array(s.noise_cov))
     return Abstraction(d, manifest, subs, verified=verify)
 
 
-def _backend(fmt: str, shape: tuple[int, ...], files: list[Path], ndim: int) -> object:
+def _backend(fmt: str, shape: tuple[int, int, int, int], files: list[Path], ndim: int) -> Backend:
     """The reader of one group's files; a bad .npy/.npz header or a shape that does not fit -> DataError."""
     def npy(p: Path, rows: int | None = None) -> NpyFile:
         try:
@@ -356,8 +385,9 @@ def _backend(fmt: str, shape: tuple[int, ...], files: list[Path], ndim: int) -> 
 
 
 class LazyPrism:
-    def __init__(self, shape, tra: Path):
-        self.shape, self.tra, self._csr = shape, tra, None
+    def __init__(self, shape: tuple[int, int, int, int], tra: Path):
+        self.shape, self.tra = shape, tra
+        self._csr: PrismBackend | None = None
 
     def _get(self) -> PrismBackend:
         if self._csr is None:
