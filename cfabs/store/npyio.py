@@ -9,6 +9,7 @@ import os
 import struct
 from collections.abc import Mapping
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -93,7 +94,8 @@ def probe_direct(path: Path, header_bytes: int) -> str | None:
 
 
 def pwrite_all(fd: int, data: np.ndarray, offset: int) -> None:
-    mv = memoryview(np.ascontiguousarray(data)).cast("B")
+    # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12 (python_version is 3.11)
+    mv = memoryview(np.ascontiguousarray(data)).cast("B")  # type: ignore[arg-type]
     while mv.nbytes:
         n = os.pwrite(fd, mv, offset)
         mv, offset = mv[n:], offset + n
@@ -117,7 +119,7 @@ class NpyFile:
     def read(self, start: int, stop: int) -> np.ndarray:
         n = max(0, stop - start)
         out = np.empty((n,) + self.shape[1:], dtype=self.dtype)
-        mv = memoryview(out).cast("B")
+        mv = memoryview(out).cast("B")  # type: ignore[arg-type]  # numpy stubs: __buffer__ only for Python >= 3.12
         off = self.offset + start * self.row * self.dtype.itemsize
         with open(self.path, "rb", buffering=0) as f:
             got = 0
@@ -148,4 +150,6 @@ def plan_from_arrays(z: Mapping[str, np.ndarray]) -> KernelPlan:
                              x_outer=bool(xo), u_outer=bool(uo), w_outer=bool(wo),
                              **{k: np.asarray(z[f"a{d}_{k}"]) for k in ("x_base", "x_off", "u_base", "u_off", "w_base", "w_off")},
                              residual=residual))
-    return KernelPlan(axes=tuple(axes), shape=tuple(int(v) for v in z["shape"]))
+    # the reader compares this shape with the manifest's (validated as 4 sizes) and refuses a mismatch
+    shape = cast("tuple[int, int, int, int]", tuple(int(v) for v in z["shape"]))
+    return KernelPlan(axes=tuple(axes), shape=shape)

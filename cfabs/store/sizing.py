@@ -8,6 +8,7 @@ import shutil
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from ..errors import AbstractionError, UsageError
 from ..lift import AuxSubsystem, LiftedNetwork
@@ -89,16 +90,16 @@ class SizeEstimate:
     chunk_bytes: int = 0
     parent_chunk_bytes: int = 0
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return dict(self.__dict__)
 
 
-def _lattice_row_floats(plan: KernelPlan) -> int:
+def _lattice_row_floats(plan: KernelPlan | CorrelatedPlan) -> int:
     """Floats stored per x̂ row by the lattice format (outer axes) ..."""
     return sum(a.nb_u * a.nb_w * (a.L + a.span + 1) for a in plan.axes if a.x_outer)
 
 
-def _lattice_shared_floats(plan: KernelPlan) -> int:
+def _lattice_shared_floats(plan: KernelPlan | CorrelatedPlan) -> int:
     return sum(a.nb_u * a.nb_w * (a.L + a.span + 1) for a in plan.axes if not a.x_outer)
 
 
@@ -114,7 +115,7 @@ _LATTICE_FACTOR = 3.0
 _PARENT_FACTOR = {"dense": 0.0, "lattice": 0.0, "sparse": 3.0, "prism": 10.0}
 
 
-def _chunk_layout(plan: KernelPlan, fmt: str, chunk_bytes: int) -> tuple[int, int]:
+def _chunk_layout(plan: KernelPlan | CorrelatedPlan, fmt: str, chunk_bytes: int) -> tuple[int, int]:
     """(x̂ rows, ŵ per row) of one chunk so that a worker's working memory stays within ``chunk_bytes``.
 
     A chunk is several whole x̂ rows, or, when one row alone exceeds the budget, a
@@ -131,11 +132,11 @@ def _chunk_layout(plan: KernelPlan, fmt: str, chunk_bytes: int) -> tuple[int, in
     return 1, int(max(1, min(nw, budget // (nu * nxp * 8))))
 
 
-def _chunk_rows(plan: KernelPlan, fmt: str, chunk_bytes: int) -> int:
+def _chunk_rows(plan: KernelPlan | CorrelatedPlan, fmt: str, chunk_bytes: int) -> int:
     return _chunk_layout(plan, fmt, chunk_bytes)[0]
 
 
-def estimate(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, plan: KernelPlan | None = None,
+def estimate(aux: AuxSubsystem, format: str = DEFAULT_FORMAT, *, plan: KernelPlan | CorrelatedPlan | None = None,
              chunk_bytes: int = DEFAULT_CHUNK_BYTES) -> SizeEstimate:
     """Sizes in entries and bytes, and peak memory of one worker, for ``aux`` in ``format``.
 
@@ -207,7 +208,7 @@ class SubsystemGroup:
     key: str
     aux: AuxSubsystem
     members: list[AuxSubsystem]
-    plan: KernelPlan
+    plan: KernelPlan | CorrelatedPlan
     est: SizeEstimate
     sharing: dict[str, float] = field(default_factory=dict)  # member name -> sharing_error(aux, member)
 
@@ -237,12 +238,12 @@ class AbstractionPlan:
     def disk_bytes(self) -> int:
         return sum(g.est.disk_bytes for g in self.groups)
 
-    def monolithic(self) -> dict:
+    def monolithic(self) -> dict[str, float]:
         """The monolithic MDP for comparison (Table 1): (∏ n_x)^2 ∏ n_u entries of 8 bytes."""
         log10 = self.lifted.monolithic_entries_log10()
         return {"entries_log10": log10, "bytes_log10": log10 + math.log10(8)}
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         subs = []
         for g in self.groups:
             for a in g.members:

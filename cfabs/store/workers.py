@@ -11,13 +11,14 @@ import queue
 import signal
 import traceback
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from ..errors import AbstractionError
-from ..mdp import KernelPlan
+from ..mdp import CorrelatedPlan, KernelPlan
 from . import npyio
 from .digest import hash_bytes
 from .npyio import DIRECT_ALIGN, aligned_buffer, pwrite_all
@@ -40,8 +41,8 @@ class Job:
     """What every worker needs: plans, format, output files (picklable)."""
 
     format: str
-    plans: tuple[KernelPlan, ...]
-    files: tuple[dict, ...]
+    plans: tuple[KernelPlan | CorrelatedPlan, ...]
+    files: tuple[dict[str, Any], ...]  # per group: output paths, .npy headers, I/O mode (write._prepare_files)
     cutoff: float
     formats: tuple[str, ...] = ()  # per group (storage_format); empty: ``format`` for all
     digest: bool = True  # hash each dense chunk as it is written (store.digest)
@@ -91,7 +92,7 @@ def _prism_text(P: np.ndarray, xs: int, nw: int, nu: int, ws: int = 0) -> bytes:
     return "".join(f"{a} {v!r}\n" for a, v in zip(lines, vals.tolist())).encode()
 
 
-def _compute(job: Job, task: Task, buf: dict) -> tuple[int, object]:
+def _compute(job: Job, task: Task, buf: dict[str, Any]) -> tuple[int, object]:
     """Do one chunk; write it (lattice, dense) or return its payload (sparse, prism). Returns (entries, payload)."""
     plan = job.plans[task.group]
     files = job.files[task.group]
@@ -161,7 +162,8 @@ def _compute(job: Job, task: Task, buf: dict) -> tuple[int, object]:
             if buf.get("defer"):
                 return entries, _DeferredWrite(args)
             return entries, write_direct_hashed(*args)
-        seg = (off, entries * 8, hash_bytes(memoryview(np.ascontiguousarray(P)).cast("B"))) if job.digest else None
+        # numpy's stubs declare ndarray.__buffer__ only for Python >= 3.12 (python_version is 3.11)
+        seg = (off, entries * 8, hash_bytes(memoryview(np.ascontiguousarray(P)).cast("B"))) if job.digest else None  # type: ignore[arg-type]
         fd = os.open(files["P"], os.O_WRONLY)
         try:
             pwrite_all(fd, P, off)
@@ -225,7 +227,7 @@ def write_direct_hashed(path: str, mm: mmap.mmap, shift: int, off: int, n: int,
 class _DeferredWrite:
     """A direct write :func:`_compute` leaves to the worker's writer thread (arguments of :func:`write_direct`)."""
 
-    args: tuple
+    args: tuple[Any, ...]
 
 
 #: errno values meaning "the disk (or quota) is full": one line for the user, not a worker traceback
@@ -245,7 +247,7 @@ def no_space_error(exc: OSError) -> AbstractionError:
                             "nothing was kept; free space or choose another --out")
 
 
-def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
+def _worker_main(job: Job, tasks: mp.Queue[Task | None], results: mp.Queue[tuple[int, str, Any]]) -> None:
     """Worker process: take chunks until a ``None`` arrives; report each (or the error) on ``results``.
 
     Direct writes of dense chunks run on a writer thread (``os.pwrite`` releases the GIL) while
@@ -255,10 +257,10 @@ def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
     for name in ("SIGTERM", "SIGHUP"):  # not the parent's handlers (cli.main): a signal ends a worker at once
         if hasattr(signal, name):
             signal.signal(getattr(signal, name), signal.SIG_DFL)
-    buf: dict = {"defer": True}
+    buf: dict[str, Any] = {"defer": True}
     parent = os.getppid()
     pool = ThreadPoolExecutor(max_workers=1)
-    inflight: list = []  # [(task, entries, future)], at most one
+    inflight: list[tuple[Task, int, Future[Any]]] = []  # [(task, entries, future)], at most one
 
     def flush() -> bool:
         while inflight:
@@ -302,7 +304,7 @@ def _worker_main(job: Job, tasks: mp.Queue, results: mp.Queue) -> None:
 def run_tasks(job: Job, tasks: list[Task], workers: int, on_result: Callable[[Task, int, object], None]) -> None:
     """Run ``tasks`` (in order when ``workers == 1``); call ``on_result`` in task order."""
     if workers <= 1 or len(tasks) <= 1:
-        buf: dict = {}
+        buf: dict[str, Any] = {}
         for t in tasks:
             entries, payload = _compute(job, t, buf)
             on_result(t, entries, payload)

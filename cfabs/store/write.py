@@ -13,8 +13,9 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import AbstractionError
+from ..errors import AbstractionError, InternalError
 from ..lift import AuxSubsystem, LiftedNetwork, lift
+from ..mdp import KernelPlan
 from ..spec import Spec, load_spec
 from .atomic import check_writable, write_dir_atomic
 from .digest import file_digest
@@ -38,7 +39,7 @@ def init_cells(lifted: LiftedNetwork, members: list[AuxSubsystem]) -> list[int]:
     return sorted(cells)
 
 
-def _prepare_files(d: Path, g: SubsystemGroup, idx: int, fmt: str, direct_io: bool | None = None) -> tuple[dict, list[str]]:
+def _prepare_files(d: Path, g: SubsystemGroup, idx: int, fmt: str, direct_io: bool | None = None) -> tuple[dict[str, Any], list[str]]:
     """Create the group's output files; return worker-side file info and the file names.
 
     A ``dense`` file gets a page-sized header; ``files["io"]`` is ``"direct"`` when ``O_DIRECT``
@@ -47,10 +48,13 @@ def _prepare_files(d: Path, g: SubsystemGroup, idx: int, fmt: str, direct_io: bo
     """
     stem = f"{idx:03d}-{g.aux.name}"
     nx, nw, nu, nxp = g.plan.shape
-    files: dict = {}
+    files: dict[str, Any] = {}
     names: list[str] = []
     if fmt == "lattice":
-        np.savez(d / f"{stem}.plan.npz", **plan_arrays(g.plan))
+        if not isinstance(g.plan, KernelPlan):
+            raise InternalError(f"storage format lattice chosen for a {type(g.plan).__name__}")
+        # numpy's stub types **kwds of savez so that a key could be allow_pickle (a bool)
+        np.savez(d / f"{stem}.plan.npz", **plan_arrays(g.plan))  # type: ignore[arg-type]
         names.append(f"{stem}.plan.npz")
         for k, a in enumerate(g.plan.axes):
             n_rows = nx if a.x_outer else 1
@@ -96,8 +100,11 @@ class _OrderedWriter:
         else:
             self.body = open(d / f"{stem}.body.tmp", "wb")
 
-    def add(self, payload) -> None:
+    def add(self, payload: object) -> None:
+        """Append one chunk: CSR pieces ``(counts, cols, vals, dropped)`` (sparse) or PRISM lines (prism, bytes)."""
         if self.fmt == "sparse":
+            if not isinstance(payload, tuple):
+                raise InternalError(f"sparse chunk payload is a {type(payload).__name__}, expected CSR pieces")
             counts, cols, vals, dropped = payload
             self.indptr.write((self.nnz + np.cumsum(counts)).astype("<i8").tobytes())
             self.indices.write(cols.astype("<u4").tobytes())
@@ -105,19 +112,21 @@ class _OrderedWriter:
             self.nnz += int(counts.sum())
             self.truncation = max(self.truncation, dropped)
         else:
+            if not isinstance(payload, bytes):
+                raise InternalError(f"prism chunk payload is a {type(payload).__name__}, expected bytes")
             self.nnz += payload.count(b"\n")
             self.body.write(payload)
 
     def close(self) -> None:
         nx, nw, nu, nxp = self.shape
         if self.fmt == "sparse":
-            for f, dt in ((self.indices, "<u4"), (self.data, "<f8")):
-                head = npy_header((self.nnz,), dt)
-                if len(head) != 128:
+            for fh, dt in ((self.indices, "<u4"), (self.data, "<f8")):
+                npy_head = npy_header((self.nnz,), dt)
+                if len(npy_head) != 128:
                     raise AbstractionError("internal: unexpected .npy header length")
-                f.seek(0)
-                f.write(head)
-                f.close()
+                fh.seek(0)
+                fh.write(npy_head)
+                fh.close()
             self.indptr.close()
             return
         self.body.write(f"{nx} 0 {nx} 1\n".encode())
@@ -156,9 +165,9 @@ class BuildResult:
 
     out: Path
     plan: AbstractionPlan
-    manifest: dict
+    manifest: dict[str, Any]
     seconds: float = 0.0
-    extra: dict = field(default_factory=dict)
+    extra: dict[str, Any] = field(default_factory=dict)
 
 
 def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str = DEFAULT_FORMAT,
@@ -219,7 +228,7 @@ def write_abstraction(spec: Spec | str | Path, out: str | Path, *, format: str =
         raise AbstractionError(f"{out} exists; pass --force to replace it")
     check_plan(plan, max_entries=max_entries, out=out)
 
-    def fill(tmp: Path) -> dict:
+    def fill(tmp: Path) -> dict[str, Any]:
         manifest = _build_into(tmp, plan, format, cutoff, progress, direct_io, digest)
         manifest["seconds"] = time.perf_counter() - t0
         if digest:
@@ -245,7 +254,10 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
                 direct_io: bool | None = None, digest: bool = True) -> dict[str, Any]:
     """Compute every chunk of every group into directory ``d``; return the manifest."""
     lifted = plan.lifted
-    files, names, writers, fmts = [], [], [], []
+    files: list[dict[str, Any]] = []
+    names: list[list[str]] = []
+    writers: list[_OrderedWriter | None] = []
+    fmts: list[str] = []
     top = fmt
     for gi, g in enumerate(plan.groups):
         fmt = storage_format(g.plan, top)
@@ -269,12 +281,14 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
     segments: dict[str, list[tuple[int, int, str]]] = {}  # dense file -> digest segments hashed by the workers
     end_fds: dict[int, int] = {}  # buffered descriptors for the unaligned ends of directly written chunks
 
-    def on_result(task: Task, entries: int, payload) -> None:
+    def on_result(task: Task, entries: int, payload: object) -> None:
         nonlocal done
         w = writers[task.group]
         if w is not None:
             w.add(payload)
         elif payload is not None:  # dense: (fallback reason or None, [(offset, bytes)], digest segment)
+            if not isinstance(payload, tuple):
+                raise InternalError(f"dense chunk payload is a {type(payload).__name__}, expected a tuple")
             why, ends, seg = payload
             if seg is not None:
                 segments.setdefault(files[task.group]["P"], []).append(seg)
