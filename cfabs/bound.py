@@ -16,17 +16,17 @@ from typing import Any
 
 import numpy as np
 
-from .check import CheckReport, check
+from .check import CheckReport, SubsystemCheck, check
 from .closed_loop import ClosedLoopExit, closed_loop_exit_mass
 from .diagnose import bound_terms, vacuity_advice
 from .dp import worst_case_exit
-from .errors import AbstractionError, CertificateError, ExactGridError, SpecError, UsageError
+from .errors import AbstractionError, CertificateError, ExactGridError, InternalError, SpecError, UsageError
 from .exact import exact_check
 from .grid import BoxGrid, Quantization, exact_internal_grid
 from .lattice_dp import from_mdp
 from .lattice_dp import worst_case_exit as lattice_worst_case_exit
 from .lift import AuxSubsystem
-from .lmi import DEFAULT_TOL, network_lmi_matrix, xcmp_blocks
+from .lmi import DEFAULT_TOL, Outcome, certificate_of, network_lmi_matrix, x_blocks, xcmp_blocks
 from .spec import Certificate, Spec
 from .store.fit import open_mdps
 from .store.identity import class_key, sharing_error
@@ -51,6 +51,20 @@ class NetworkConstants:
     @property
     def psi(self) -> float:
         return self.psi_local + self.psi_beta
+
+
+def _checked(o: Outcome | None, what: str) -> Outcome:
+    """The outcome of a condition that :func:`require_certified` has seen hold (None: it was never evaluated)."""
+    if o is None:
+        raise CertificateError(f"{what}: not evaluated (some certificate is missing)")
+    return o
+
+
+def _psi_coefficient(s: SubsystemCheck) -> float:
+    """c_i of a certified subsystem (None only without a certificate, which require_certified refuses)."""
+    if s.psi_coefficient is None:
+        raise CertificateError(f"{s.aux.name}: no certificate")
+    return s.psi_coefficient
 
 
 def effective_certificates(report: CheckReport) -> tuple[list[Certificate], float]:
@@ -80,11 +94,11 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
         o = exact.network if i is None else exact.local[i]
         return o is not None and o.status == "holds"
 
-    out = []
+    out: list[Certificate] = []
     changed = False
     for i, s in enumerate(report.subsystems):
-        c = s.aux.certificate
-        eta = max(0.0, -float(s.local_lmi.margin))
+        c = certificate_of(s.aux)
+        eta = max(0.0, -float(_checked(s.local_lmi, s.aux.name).margin))
         if eta > 0.0 and holds_exactly(i):
             eta = 0.0
         if eta > 0.0:
@@ -94,10 +108,11 @@ def effective_certificates(report: CheckReport) -> tuple[list[Certificate], floa
                 raise CertificateError(
                     f"no guarantee: the local LMI of {s.aux.name!r} holds only within the tolerance (margin {-eta:.3g}); "
                     f"absorbing it needs κ̂ = {kh:.3g} >= 1. Tighten the certificate (e.g. `cfabs certify --all`)")
-            c = c.model_copy(update={"kappa_hat": kh, "X11": c.X11 + eta * np.eye(c.X11.shape[0])})
+            X11 = x_blocks(c)[0]
+            c = c.model_copy(update={"kappa_hat": kh, "X11": X11 + eta * np.eye(X11.shape[0])})
         out.append(c)
     if not changed:  # the certificates are the checked ones: reuse check's Con_1a margin (−λmax)
-        slack = max(0.0, -float(report.compositional_lmi.margin))
+        slack = max(0.0, -float(_checked(report.compositional_lmi, "network").margin))
         return out, 0.0 if slack > 0.0 and holds_exactly(None) else slack
     S = network_lmi_matrix(report.lifted.G_aux, out, report.mu)
     slack = max(0.0, float(np.linalg.eigvalsh(S)[-1])) if S.size else 0.0
@@ -120,10 +135,13 @@ def network_constants(report: CheckReport) -> NetworkConstants:
     beta = np.array([s.beta for s in subs])
     q = np.array([s.q_state for s in subs])
     base_kappa = float(min(1.0 - c.kappa_hat for c in certs))
-    psi_local = float(sum(m * s.psi_coefficient * s.q_effective ** 2 for m, s in zip(mu, subs)))  # q + ‖E_d‖γ (§14)
+    psi_local = float(sum(m * _psi_coefficient(s) * s.q_effective ** 2 for m, s in zip(mu, subs)))  # q + ‖E_d‖γ (§14)
     if np.any(beta > 0):
         admissible = float(min(m * (1.0 - c.kappa_hat) * lm for m, c, lm in zip(mu, certs, lmins)))
-        mu_bar = min(report.spec.mu_bar, admissible)
+        spec_mu_bar = report.spec.mu_bar
+        if spec_mu_bar is None:  # Con111 needs mu_bar when β > 0: require_certified refuses this
+            raise InternalError("internal inputs with β > 0 but no mu_bar passed the certification check")
+        mu_bar = min(spec_mu_bar, admissible)
         kappa = (1.0 - mu_bar) * base_kappa
         psi_beta = _psi_beta(report, certs, beta, mu_bar)
     else:
@@ -141,7 +159,7 @@ def _psi_beta(report: CheckReport, certs: list[Certificate], beta: np.ndarray, m
     X11, X12, _ = xcmp_blocks(certs, report.mu)
     C = report.lifted.G_aux.T @ X11 + X12.T
     sigma = float(np.linalg.norm(C, 2)) if C.size else 0.0
-    local = sum(m * max(0.0, float(np.linalg.eigvalsh(c.X11)[-1])) * b ** 2
+    local = sum(m * max(0.0, float(np.linalg.eigvalsh(x_blocks(c)[0])[-1])) * b ** 2
                 for m, c, b in zip(report.mu, certs, beta))
     return float(beta @ beta) * sigma ** 2 / mu_bar ** 2 + float(local)
 
@@ -180,7 +198,7 @@ def initial_value(report: CheckReport, x0: np.ndarray) -> tuple[float, list[int]
                                         f"{s.aux.state_set.tolist()}; the guarantee needs a ∈ X")], _src(spec))
         a_hat = grid.quantize(a)[0]
         e = a - a_hat
-        V0 += float(m * e @ s.aux.certificate.Mtilde @ e)
+        V0 += float(m * e @ certificate_of(s.aux).Mtilde @ e)
         cells.append(idx)
     return V0, cells
 
@@ -479,7 +497,7 @@ def _closed_loop(rep: CheckReport, cells: list[int], T: int, mdps: Any, opened: 
 
 def _why_vacuous(b: BoundReport, rep: CheckReport) -> str:
     if b.exit is not None and b.exit.total >= 0.5:
-        worst = max(b.exit.per_subsystem, key=b.exit.per_subsystem.get)
+        worst = max(b.exit.per_subsystem, key=b.exit.per_subsystem.__getitem__)
         s = next(s for s in rep.subsystems if s.aux.name == worst)
         std = float(np.sqrt(np.max(np.diag(s.aux.noise_cov))))
         width = float(np.min(s.aux.state_set[:, 1] - s.aux.state_set[:, 0]))
@@ -519,7 +537,7 @@ class SweepRow:
     def probability(self) -> float:
         return 1.0 - self.bound
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"delta": self.delta, "epsilon": self.epsilon, "bound": self.bound, "probability": self.probability,
                 "branch": self.branch, "largest_mdp_entries": self.largest_mdp_entries,
                 "largest_mdp_bytes": self.largest_mdp_bytes, "monolithic_entries_log10": self.monolithic_entries_log10,
@@ -563,7 +581,7 @@ def sweep(spec: Spec, deltas: np.ndarray | None = None, epss: np.ndarray | None 
             a = spec.initial_state[offs[i]:offs[i + 1]]
             k = np.clip(np.floor((a - box[:, 0]) / w), 0, counts - 1)
             e = a - (box[:, 0] + (k + 0.5) * w)
-            V0 += float(m * e @ s.aux.certificate.Mtilde @ e)
+            V0 += float(m * e @ certificate_of(s.aux).Mtilde @ e)
             ig = s.aux.internal_grid
             nw = ig.size
             if ig.exact:  # the exact lattice of the scaled grids (convention 5)

@@ -12,13 +12,23 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 from .exact import ExactOutcome, ExactReport, exact_check
 from .grid import Quantization
 from .lift import AuxSubsystem, LiftedNetwork, lift
-from .lmi import DEFAULT_TOL, Outcome, alpha_coefficient, local_key, local_lmi, network_lmi, psi_coefficient
+from .lmi import (
+    DEFAULT_TOL,
+    Outcome,
+    alpha_coefficient,
+    certificate_of,
+    local_key,
+    local_lmi,
+    network_lmi,
+    psi_coefficient,
+)
 from .spec import Spec, interval_image, state_box
 
 
@@ -46,7 +56,7 @@ class SubsystemCheck:
     def has_certificate(self) -> bool:
         return self.aux.certificate is not None
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         lmi = self.local_lmi.to_dict() if self.local_lmi is not None else {
             "holds": False, "status": "missing", "margin": None, "detail": self.problem or "no certificate"}
         out = self.aux.to_dict(self.quantization)
@@ -78,7 +88,7 @@ class MuBarCheck:
     def holds(self) -> bool:
         return self.status in ("holds", "not needed")
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"holds": self.holds, "status": self.status, "needed": self.needed, "value": self.value,
                 "required": self.required}
 
@@ -114,7 +124,7 @@ class CheckReport:
     def verdict(self) -> str:
         return "pass" if self.passed else "fail"
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         out = self._to_dict()
         if self.exact is not None:  # exact: {status: holds|fails|not_attempted, pivot, detail} per condition
             for i, sd in enumerate(out["subsystems"]):
@@ -127,7 +137,7 @@ class CheckReport:
             out["exact"] = {"reading": self.exact.reading, "data": self.exact.data}
         return out
 
-    def _to_dict(self) -> dict:
+    def _to_dict(self) -> dict[str, Any]:
         net = self.compositional_lmi
         return {
             "spec": str(self.spec.source) if self.spec.source is not None else self.spec.name,
@@ -205,7 +215,7 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
             quantization, q_disturbance=qd))
     mu = spec.mu if spec.mu is not None else np.ones(net.N)
     have_all = all(r.local_lmi is not None for r in results)
-    comp = network_lmi(net.G_aux, [a.certificate for a in net.subsystems], mu, tol) if have_all else None
+    comp = network_lmi(net.G_aux, [certificate_of(a) for a in net.subsystems], mu, tol) if have_all else None
     needed = any(r.beta > 0 for r in results)
     required = None
     if have_all:

@@ -22,7 +22,7 @@ import numpy as np
 import scipy.fft as sfft
 from scipy.ndimage import maximum_filter1d, minimum_filter1d
 
-from .errors import AbstractionError
+from .errors import AbstractionError, InternalError
 from .mdp import KernelPlan, cell_mass, lower_mass, upper_mass
 
 #: elements of the (x̂ chunk, ŵ, ν̂) gather table held at once
@@ -53,7 +53,7 @@ def from_mdp(mdp: Any) -> tuple[KernelPlan, Lattices]:
     """(plan, stored lattices) of a lattice-format :class:`cfabs.store.SubsystemMDP` (read-only access)."""
     backend = getattr(mdp, "_backend", None)
     plan = getattr(backend, "plan", None)
-    if getattr(mdp, "format", None) != "lattice" or not isinstance(plan, KernelPlan):
+    if backend is None or getattr(mdp, "format", None) != "lattice" or not isinstance(plan, KernelPlan):
         raise AbstractionError(f"expected a lattice-format MDP with a product-noise KernelPlan, found {mdp!r}; "
                                "use the streamed DP (cfabs.dp) for other formats and correlated noise")
     return plan, backend.arrays
@@ -180,7 +180,7 @@ def _index(plan: KernelPlan, w_mask: np.ndarray | None) -> _Index:
     base_x = np.zeros(nx, dtype=np.int64)
     base_uw = np.zeros((iw.size, nu), dtype=np.int64)
     base_u0 = np.zeros(nu, dtype=np.int64)
-    window = []
+    window: list[tuple[int, int, int] | None] = []
     for a, m in zip(plan.axes, mult):
         P = a.span + 1
         ru = (iu if a.u_outer else np.zeros(nu, dtype=np.int64)) * a.nb_w
@@ -189,11 +189,12 @@ def _index(plan: KernelPlan, w_mask: np.ndarray | None) -> _Index:
         base_uw += m * ((ru[None, :] + rw[:, None]) * P + a.span - a.u_off[None, :] - a.w_off[iw][:, None])
         base_u0 += m * (ru * P + a.span - a.u_off)
         window.append(None if a.w_outer else _ap(a.w_off[iw]))
-    box = all(w is not None for w in window)
+    full = [w for w in window if w is not None]
+    box = len(full) == len(window)
     if box:
         offs = np.stack([a.w_off[iw] for a in plan.axes], axis=1)
-        box = np.unique(offs, axis=0).shape[0] == int(np.prod([w[2] for w in window]))
-    return _Index(base_x, base_uw, tuple(window) if box else None, base_u0 if box else None, int(np.prod(sizes)))
+        box = np.unique(offs, axis=0).shape[0] == int(np.prod([w[2] for w in full]))
+    return _Index(base_x, base_uw, tuple(full) if box else None, base_u0 if box else None, int(np.prod(sizes)))
 
 
 def _reduce_w(H: np.ndarray, idx: _Index, ixs: np.ndarray, op: str, naxes: int) -> np.ndarray:
@@ -210,6 +211,8 @@ def _reduce_w(H: np.ndarray, idx: _Index, ixs: np.ndarray, op: str, naxes: int) 
             W = _trailing(W, 2 * d + 1, step, k, op)
             shift += mult * start
             mult *= W.shape[2 * d] * W.shape[2 * d + 1]
+        if idx.base_u0 is None:
+            raise InternalError("_reduce_w: an ŵ window without its ν̂ offsets")
         pos = idx.base_x[ixs, None] + idx.base_u0[None, :] - shift
         return W.reshape(-1)[pos]
     out = np.empty((ixs.size, nu))
@@ -453,7 +456,9 @@ def _interior_bound(fl: np.ndarray, fr: np.ndarray, n: np.ndarray, M: float) -> 
     """
     with np.errstate(divide="ignore", invalid="ignore"):
         ds = np.where(M > 0, n / 2 - (fr - fl) / (M * n), np.where(fr > fl, 1.0, n - 1))
-    d = np.clip(np.nan_to_num(ds, nan=1.0, posinf=n - 1, neginf=1.0), 1.0, np.maximum(n - 1, 1.0))
+    # numpy accepts an array posinf (broadcast like np.copyto); its stubs say float | None
+    d = np.clip(np.nan_to_num(ds, nan=1.0, posinf=n - 1, neginf=1.0),  # type: ignore[call-overload]
+                1.0, np.maximum(n - 1, 1.0))
     return fl + (fr - fl) * d / n - 0.5 * M * d * (n - d)
 
 
@@ -470,6 +475,8 @@ def _bnb_reduce(plan: KernelPlan, idx: _Index, v_ext: np.ndarray, op: str) -> np
     N = a.count
     v, vs = np.asarray(v_ext[:N], dtype=float), float(v_ext[N])
     sgn = 1.0 if op == "min" else -1.0
+    if idx.window is None:
+        raise InternalError("_bnb_reduce needs the ŵ offsets as a window (an arithmetic progression)")
     start, step, k = idx.window[0]
     c = np.diff(np.concatenate([[vs], v, [vs]]))
     M = float(np.abs(c).sum()) * _ZPHI / a.sigma**2 * (step * a.h) ** 2  # |F''| per AP index, squared

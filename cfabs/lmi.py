@@ -18,10 +18,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
+from .errors import CertificateError, InternalError
 from .lift import AuxSubsystem, block_diag
 from .spec import Certificate, Nonlinear
 
@@ -45,9 +46,23 @@ class Outcome:
     def holds(self) -> bool:
         return self.status == "holds"
 
-    def to_dict(self) -> dict:
+    def to_dict(self) -> dict[str, Any]:
         return {"holds": self.holds, "status": self.status, "margin": self.margin, "threshold": self.threshold,
                 "detail": self.detail}
+
+
+def certificate_of(a: AuxSubsystem) -> Certificate:
+    """The certificate of ``a``; :class:`CertificateError` when it has none (callers have checked it exists)."""
+    if a.certificate is None:
+        raise CertificateError(f"{a.name}: no certificate")
+    return a.certificate
+
+
+def x_blocks(cert: Certificate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """X̄11, X̄12, X̄22 of a certificate; spec loading fills them when p' = 0, so None is an internal error."""
+    if cert.X11 is None or cert.X12 is None or cert.X22 is None:
+        raise InternalError("a certificate without X11, X12 or X22 reached the LMI (spec loading fills them)")
+    return cert.X11, cert.X12, cert.X22
 
 
 def _sym(X: np.ndarray) -> np.ndarray:
@@ -110,7 +125,7 @@ def local_lmi_sides(A: np.ndarray, B: np.ndarray, D: np.ndarray, cert: Certifica
     m = B.shape[1]
     K = cert.K if cert.K is not None else np.zeros((m, n))
     Mt, pi, kh = cert.Mtilde, cert.pi, cert.kappa_hat
-    X11, X12, X22 = cert.X11, cert.X12, cert.X22
+    X11, X12, X22 = x_blocks(cert)
     X21 = X12.T
     if nonlinear is not None:
         A_eff, b_eff = loop_transform(A, nonlinear)
@@ -151,9 +166,10 @@ def local_lmi(A: np.ndarray, B: np.ndarray, D: np.ndarray, cert: Certificate,
 
 def xcmp_blocks(certs: list[Certificate], mu: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Block-diagonal (μ_i X11_i), (μ_i X12_i), (μ_i X22_i) of ``X_cmp`` (``Def_3a``)."""
-    X11 = block_diag([mu_i * c.X11 for mu_i, c in zip(mu, certs)])
-    X12 = block_diag([mu_i * c.X12 for mu_i, c in zip(mu, certs)])
-    X22 = block_diag([mu_i * c.X22 for mu_i, c in zip(mu, certs)])
+    blocks = [x_blocks(c) for c in certs]
+    X11 = block_diag([mu_i * b[0] for mu_i, b in zip(mu, blocks)])
+    X12 = block_diag([mu_i * b[1] for mu_i, b in zip(mu, blocks)])
+    X22 = block_diag([mu_i * b[2] for mu_i, b in zip(mu, blocks)])
     return X11, X12, X22
 
 
@@ -212,7 +228,7 @@ def _network_scale(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray) 
     """‖[G_a; I]‖² ‖X_cmp‖ bounded above cheaply (the scale of the Con_1a tolerance)."""
     # the norm of a block-diagonal matrix is the largest block norm; for G_a the cheap upper
     # bound sqrt(‖G‖₁‖G‖∞) >= ‖G‖₂ keeps the scale honest without an SVD of a large matrix
-    x_norm = max(max(mu_i * max(_norm2(c.X11), _norm2(c.X12), _norm2(c.X22)) for mu_i, c in zip(mu, certs)), 0.0)
+    x_norm = max(max(mu_i * max(_norm2(X) for X in x_blocks(c)) for mu_i, c in zip(mu, certs)), 0.0)
     g_norm = abs_norm_bound(G_aux)
     stack_norm2 = 1.0 + g_norm ** 2
     return float(stack_norm2 * x_norm)
@@ -230,8 +246,8 @@ def alpha_coefficient(cert: Certificate) -> float:
 
 def local_key(a: AuxSubsystem) -> bytes:
     """Everything a local LMI depends on: identical subsystems (e.g. from ``count:``) are checked once."""
-    c = a.certificate
-    parts = [a.A, a.B, a.D, a.K, c.Mtilde, c.X11, c.X12, c.X22, np.array([c.kappa_hat, c.pi])]
+    c = certificate_of(a)
+    parts = [a.A, a.B, a.D, a.K, c.Mtilde, *x_blocks(c), np.array([c.kappa_hat, c.pi])]
     key = b"".join(np.ascontiguousarray(p, dtype=float).tobytes() + str(p.shape).encode() for p in parts)
     if a.nonlinear is not None:
         nl = a.nonlinear

@@ -17,6 +17,8 @@ from .parse import MAX_SWEEP_POINTS, check_number, parse_sweep, warn_unverified
 from .render import StderrProgress, fit_table, fmt_count, fmt_num, print_json, stdout_console
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from ..bound import BoundReport
 
 
@@ -58,18 +60,18 @@ def run(
     check_number(eps, "--eps")
     if mdps is not None and no_verify:
         warn_unverified(mdps)
-        mdps = load_abstraction(mdps, verify=False)  # type: ignore[assignment]  # a mapping: bound() skips the digests
+        mdps = load_abstraction(mdps, verify=False)  # a mapping: bound() skips the digests
     s = load_spec(spec)
     rep = check(s, quantization=quantization)  # type: ignore[arg-type]
     if sweeps:
-        axes: dict[str, object] = {}
+        axes: dict[str, np.ndarray] = {}
         for text in sweeps:
             name, values = parse_sweep(text)
             if name in axes:
                 raise SpecError(f"--sweep {name} given twice")
             axes[name] = values
-        if math.prod(len(v) for v in axes.values()) > MAX_SWEEP_POINTS:  # type: ignore[arg-type]
-            raise UsageError(f"--sweep: {' x '.join(str(len(v)) for v in axes.values())} points in all, "  # type: ignore[arg-type]
+        if math.prod(len(v) for v in axes.values()) > MAX_SWEEP_POINTS:
+            raise UsageError(f"--sweep: {' x '.join(str(len(v)) for v in axes.values())} points in all, "
                              f"at most {MAX_SWEEP_POINTS:,}")
         rows = sweep(s, axes.get("delta"), axes.get("eps"), horizon=horizon, quantization=quantization,  # type: ignore[arg-type]
                      report=rep)
@@ -78,7 +80,7 @@ def run(
         if json_out:
             print_json({"spec": str(spec), "quantization": quantization, "rows": [r.to_dict() for r in rows],
                         "plot": str(plot) if plot else None})
-            return
+            return None
         console = stdout_console()
         columns = [("δ", "right", 0), ("ε", "right", 0), ("bound", "right", 0), ("closeness", "right", 0),
                    ("MDP entries", "right", 0), ("MDP bytes", "right", 2), ("monolithic", "right", 1)]
@@ -90,7 +92,7 @@ def run(
                           "monolithic": "bytes of the monolithic MDP"})
         if plot is not None:
             console.print(f"  plot written to {plot}")
-        return
+        return None
     with StderrProgress("bound: exit mass") as bar:
         b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
                   progress=lambda name, t, total: bar.update(t, total, message=name),
@@ -135,7 +137,9 @@ def render(b: BoundReport) -> None:
                       ", ".join(f"{k}: {fmt_num(v, 3)}" for k, v in shown))
         if b.exit.truncation_total:
             table.add_row("MDP row error (T_d · Σ_i per step)", fmt_num(b.horizon * b.exit.truncation_total, 6))
-        table.add_row("combined bound", f"{fmt_num(b.combined_bound, 6)}  →  " + _closeness(b.combined_bound))
+        combined = b.combined_bound  # not None: there is an exit mass
+        if combined is not None:
+            table.add_row("combined bound", f"{fmt_num(combined, 6)}  →  " + _closeness(combined))
     cl = b.closed_loop
     if cl is not None and b.closed_loop_combined is not None:
         table.add_row("exit mass (closed loop)", f"{fmt_num(cl.total, 6)}  ({cl.inputs}; adversary {cl.adversary}"
