@@ -32,12 +32,17 @@ demo: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check cfabs tests bench
+	$(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python bench/bench_check.py
 	cd bench && ../$(BIN)/python bench_certify.py
 	$(BIN)/python bench/bench_simulate.py
 	$(BIN)/python bench/bench_abstract.py
+	$(BIN)/python bench/bench_lattice_dp.py
+	$(BIN)/python bench/bench_closed_loop.py
+	$(BIN)/python bench/bench_scale.py
+	$(BIN)/python bench/bench_verify.py
 	$(BIN)/python -m pytest -q -m slow
 
 clean:
