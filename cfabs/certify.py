@@ -1,26 +1,13 @@
 """Find certificates that satisfy every condition and make the error bound small.
 
-Method (documented in README "How certify searches"):
-
-* **Normalisation.** Every condition is homogeneous in (M̃_i, X̄_i) once the
-  S-procedure constants of ``Eq_88a`` (−F, 2/b̃) carry a multiplier τ ≥ 0 (any
-  positive multiple of the slope inequality is valid); μ_i is absorbed into
-  (M̃_i, X̄_i), so μ_i = 1. We impose M̃_i ⪰ I (α ≥ 1) and rescale by 1/τ at the end,
-  which gives certificates of the printed ``Eq_88a`` exactly and leaves the bound unchanged.
-* **SDP for fixed scalars.** For fixed κ̂ (shared: the network κ uses min_i(1 − κ̂_i),
-  so a common κ̂ loses nothing), π_i, μ̄ and gains K_i, the local LMIs
-  (``Eq_888a``/``Eq_88a``), ``Con_1a`` and epigraphs t_i ≥ λmax(M̃_i),
-  s ≥ σmax(C)², r_i ≥ λmax(X̄_i^{11}) form an SDP. Its objective is the branch-2
-  form of ``Eq_25``, linear in (V0, ψ): V0 (1−κ)^T + ψ (1 − (1−κ)^T)/κ. Solved
-  with cvxpy + Clarabel, strict margins η so that the independent check passes.
-* **Scalars outside.** Coordinate search over grids of κ̂, each π_i and μ̄/(1 − κ̂),
-  keeping the best *verified* bound (the certificate is re-checked with
-  :func:`cfabs.check.check` and the bound recomputed with :func:`cfabs.bound.bound`).
-* **Gains.** K_i = 0, the discrete LQR gain (Q = I, R = I) on (Ã_i, B_i), and a pattern
-  search over K = t·K_lqr (:mod:`cfabs.certify_gain`); the best verified bound wins.
-* **Scale.** Identical subsystems share one certificate. When all subsystems are
-  identical and scalar with a normal G_a, ``Con_1a`` is exactly one linear
-  inequality per eigenvalue λ of G_a: X11|λ|² + 2 X12 Re λ + X22 ≤ 0.
+For fixed scalars (a common κ̂, π_i per class, μ̄ = θ(1 − κ̂)) and gains K_i, the local LMIs
+(``Eq_888a``/``Eq_88a``), ``Con_1a`` and the epigraphs of λmax(M̃_i), σmax(C)² and λmax(X̄_i^{11})
+form an SDP (:mod:`cfabs.certify_sdp`, cvxpy + Clarabel) whose objective is the branch-2 form of
+``Eq_25``; outside, a coordinate search over the scalars, the gains (0, LQR, an SDP variable or a
+pattern search, :mod:`cfabs.certify_gain`) and the scale. Large networks use the decomposed
+method (:mod:`cfabs.certify_decomposed`). Every candidate is re-checked by :func:`cfabs.check.check`
+and its bound recomputed; the best *verified* bound wins, rounded so that it holds exactly
+(:mod:`cfabs.certify_exact`). Derivations: ``docs/derivations.md`` §5, §5b, §6a.
 """
 
 from __future__ import annotations

@@ -193,7 +193,13 @@ class _Problem:
                 cons.append(X11 << r * np.eye(p))
                 obj_psi = obj_psi + self.r_weight[k] * r
             self.vars.append({"Mt": Mt, "X11": X11, "X12": X12, "X22": X22, "tau": tau, "r": r, "N": Nv})
-        self.s = None
+        obj_psi = self._network_constraints(cons, obj_psi, need_beta)
+        self.problem = cp.Problem(cp.Minimize(obj_psi + obj_v), cons)
+
+    def _network_constraints(self, cons: list[Any], obj_psi: Any, need_beta: bool) -> Any:
+        """``Con_1a`` (exactly per eigenvalue of G_a for one scalar class with a normal G_a) and the σmax(C)² epigraph."""
+        net, classes = self.net, self.classes
+        self.s: Any = None
         G = net.G_aux
         reduced = (len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(G))
         self.reduced = reduced
@@ -228,7 +234,7 @@ class _Problem:
                 ptot = G.shape[0]
                 cons.append(cp.bmat([[s * np.eye(ptot), C.T], [C, np.eye(ntot)]]) >> 0)  # type: ignore[attr-defined]
                 obj_psi = obj_psi + self.beta_weight * s
-        self.problem = cp.Problem(cp.Minimize(obj_psi + obj_v), cons)
+        return obj_psi
 
     def solve(self) -> str:
         """Solve with Clarabel; the status is returned (inaccurate results are never used as certificates)."""

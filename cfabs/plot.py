@@ -11,7 +11,7 @@ import numpy as np
 
 from .bound import SweepRow
 from .errors import MissingDependencyError
-from .simulate import SimulationReport
+from .simulation_report import SimulationReport
 from .synthesize import PolicyGroup, SynthesisResult
 
 

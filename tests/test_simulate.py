@@ -23,7 +23,8 @@ from scipy.stats import beta, norm
 import cfabs
 from cfabs.certify import apply_certificates, certify
 from cfabs.errors import InputError
-from cfabs.simulate import EventCheck, clopper_pearson, simulate
+from cfabs.simulate import simulate
+from cfabs.simulation_report import EventCheck, clopper_pearson
 from cfabs.spec import dump_spec
 from cfabs.store.policies import load_policies, write_policy_manifest
 

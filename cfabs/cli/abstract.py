@@ -11,7 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TaskP
 
 from ..errors import AbstractionError
 from ..lift import lift
-from ..spec import load_spec
+from ..spec import Spec, load_spec
 from ..store.atomic import check_writable
 from ..store.formats import DEFAULT_CHUNK_BYTES, DEFAULT_FORMAT, DEFAULT_MAX_ENTRIES, FORMATS, fmt_bytes
 from .outcome import Outcome
@@ -51,7 +51,6 @@ def run(
     Exit 0 on success, 1 when the run is refused (memory, size, existing
     output) or fails, 2 for an invalid spec, 130 when interrupted.
     """
-    from ..store.sizing import check_plan, plan_abstraction
     from ..store.write import write_abstraction
 
     if format not in FORMATS:
@@ -68,21 +67,7 @@ def run(
     console = stdout_console()
     loaded = load_spec(spec)
     if dry_run:
-        plan = plan_abstraction(lift(loaded), format, workers=workers, max_memory=mem, cutoff=cutoff or 0.0,
-                                chunk_bytes=chunk)
-        if json_out:
-            try:
-                check_plan(plan, max_entries=int(max_entries), out=out)
-                verdict = "ok"
-            except AbstractionError as exc:
-                verdict = str(exc)
-            print_json({**plan.to_dict(), "verdict": verdict})
-            return Outcome.of(verdict == "ok")
-        render_plan(plan, console)
-        check_plan(plan, max_entries=int(max_entries), out=out)
-        console.print(f"  dry run: nothing written; `cfabs abstract {spec} --out {out}"
-                      + (f" --format {format}" if format != DEFAULT_FORMAT else "") + "` would build it")
-        return None
+        return _dry_run(loaded, spec, out, format, workers, mem, cutoff, chunk, int(max_entries), json_out, console)
     progress = Progress(TextColumn("[bold]{task.description}"), BarColumn(), TaskProgressColumn(),
                         MofNCompleteColumn(), TextColumn("{task.fields[rate]}"), TimeRemainingColumn(),
                         console=console, transient=False, disable=json_out)
@@ -117,6 +102,28 @@ def run(
     trunc = max((s["truncation"] for s in m["subsystems"]), default=0.0)
     if trunc > 0:
         console.print(f"  [yellow]note:[/yellow] the cutoff moved at most {trunc:.3g} probability per row into the sink")
+    return None
+
+
+def _dry_run(loaded: Spec, spec: Path, out: Path, format: str, workers: int | None, mem: int | None,
+             cutoff: float | None, chunk: int, max_entries: int, json_out: bool, console: Console) -> Outcome | None:
+    """Sizes, memory and disk estimates of a run, and whether it would be accepted; nothing is written."""
+    from ..store.sizing import check_plan, plan_abstraction
+
+    plan = plan_abstraction(lift(loaded), format, workers=workers, max_memory=mem, cutoff=cutoff or 0.0,
+                            chunk_bytes=chunk)
+    if json_out:
+        try:
+            check_plan(plan, max_entries=max_entries, out=out)
+            verdict = "ok"
+        except AbstractionError as exc:
+            verdict = str(exc)
+        print_json({**plan.to_dict(), "verdict": verdict})
+        return Outcome.of(verdict == "ok")
+    render_plan(plan, console)
+    check_plan(plan, max_entries=max_entries, out=out)
+    console.print(f"  dry run: nothing written; `cfabs abstract {spec} --out {out}"
+                  + (f" --format {format}" if format != DEFAULT_FORMAT else "") + "` would build it")
     return None
 
 

@@ -14,7 +14,7 @@ from .parse import check_number, warn_unverified
 from .render import fit_table, fmt_num, print_json, stdout_console
 
 if TYPE_CHECKING:
-    from ..simulate import SimulationReport
+    from ..simulation_report import SimulationReport
     from ..store.policies import Policy
 
 
