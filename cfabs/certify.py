@@ -29,7 +29,7 @@ from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, g
 from .check import CheckReport, check
 from .errors import CertificateError, InternalError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
-from .lmi import DEFAULT_TOL
+from .lmi import DEFAULT_TOL, psi_factor
 from .spec import Certificate, InputPoints, Network, Spec
 
 Status = Literal["certified", "infeasible", "inconclusive"]
@@ -224,7 +224,7 @@ class _Search:
         kappa = (1.0 - mu_bar) * (1.0 - kh) if mu_bar is not None else (1.0 - kh)  # None iff not need_beta
         decay = (1.0 - kappa) ** self.horizon
         w_psi = (1.0 - decay) / kappa
-        pw = [w_psi * (1.0 + (3.0 if self.nonlinear[k] else 2.0) / st["pi"][k]) * c.q ** 2 * len(c.members)
+        pw = [w_psi * psi_factor(st["pi"][k], self.nonlinear[k]) * c.q ** 2 * len(c.members)
               for k, c in enumerate(classes)]
         rw = [w_psi * c.beta ** 2 * len(c.members) for c in classes]
         bw = w_psi * self.beta2 / mu_bar ** 2 if mu_bar is not None else 0.0
@@ -279,7 +279,7 @@ class _Search:
         psi = 0.0
         V0 = 0.0
         for k, (c, v) in enumerate(zip(self.classes, lam)):
-            coef = 1.0 + (3.0 if self.nonlinear[k] else 2.0) / certs[k].pi
+            coef = psi_factor(certs[k].pi, self.nonlinear[k])
             psi += coef * float(v[-1]) * c.q ** 2 * len(c.members)
             V0 += float(np.trace(certs[k].Mtilde @ c.ee))
             if self.need_beta and c.beta > 0:

@@ -237,7 +237,12 @@ def _network_scale(G_aux: np.ndarray, certs: list[Certificate], mu: np.ndarray) 
 def psi_coefficient(cert: Certificate, nonlinear: bool) -> float:
     """c_i with ψ_i = c_i q_i²: (1+3/π)λmax(M̃) (``Eq_55a``) or (1+2/π)λmax(M̃) (``Eq_555a``)."""
     lam = float(np.linalg.eigvalsh(cert.Mtilde)[-1])
-    return (1.0 + (3.0 if nonlinear else 2.0) / cert.pi) * lam
+    return psi_factor(cert.pi, nonlinear) * lam
+
+
+def psi_factor(pi: float, nonlinear: bool) -> float:
+    """1 + 3/π (``Eq_55a``, nonlinear) or 1 + 2/π (``Eq_555a``, linear): ψ_i = factor · λmax(M̃_i) q_i²."""
+    return 1.0 + (3.0 if nonlinear else 2.0) / pi
 
 
 def alpha_coefficient(cert: Certificate) -> float:
