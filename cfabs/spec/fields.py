@@ -59,14 +59,18 @@ def parse_matrix(v: Any, *, allow_inf: bool = False) -> FloatArray:
     return arr
 
 
+def _numbers(v: Any, expected: str) -> FloatArray:
+    """A number (length 1) or a non-empty list of numbers, as a 1-D array; else ``expected`` vs what was found."""
+    if is_number(v):
+        return np.array([float(v)])
+    if isinstance(v, list) and v and all(is_number(x) for x in v):
+        return np.array(v, dtype=float)
+    raise ValueError(f"expected {expected}, found {describe(v)}")
+
+
 def parse_vector(v: Any) -> FloatArray:
     """A number (length 1) or a non-empty list of finite numbers, as a 1-D array."""
-    if is_number(v):
-        arr = np.array([float(v)])
-    elif isinstance(v, list) and v and all(is_number(x) for x in v):
-        arr = np.array(v, dtype=float)
-    else:
-        raise ValueError(f"expected a vector (a number, or a list of numbers like [1.0, 0.0]), found {describe(v)}")
+    arr = _numbers(v, "a vector (a number, or a list of numbers like [1.0, 0.0])")
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"entries must be finite, found {v}")
     return arr
@@ -92,12 +96,7 @@ def parse_box(v: Any, *, closed: bool = False) -> FloatArray:
 
 def parse_widths(v: Any) -> FloatArray:
     """A positive finite cell width: a number, or one per dimension."""
-    if is_number(v):
-        arr = np.array([float(v)])
-    elif isinstance(v, list) and v and all(is_number(x) for x in v):
-        arr = np.array(v, dtype=float)
-    else:
-        raise ValueError(f"expected a cell width (a number or a list of numbers), found {describe(v)}")
+    arr = _numbers(v, "a cell width (a number or a list of numbers)")
     if not np.all(np.isfinite(arr)) or np.any(arr <= 0):
         raise ValueError(f"cell widths must be positive and finite, found {v}")
     return arr
