@@ -150,7 +150,7 @@ class CheckReport:
             "quantization": self.quantization,
             "subsystems": [s.to_dict() for s in self.subsystems],
             "network": {
-                "G_aux": matrix_json(self.lifted.G_sparse),
+                "G_aux": matrix_json(self.lifted.G_net),
                 "mu": self.mu.tolist(),
                 "compositional_lmi": net.to_dict() if net is not None else {"holds": False, "status": "missing",
                                                                              "margin": None, "detail": "some certificate is missing"},
@@ -218,7 +218,7 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
             quantization, q_disturbance=qd))
     mu = spec.mu if spec.mu is not None else np.ones(net.N)
     have_all = all(r.local_lmi is not None for r in results)
-    comp = network_lmi(net.G_sparse, [certificate_of(a) for a in net.subsystems], mu, tol) if have_all else None
+    comp = network_lmi(net.G_net, [certificate_of(a) for a in net.subsystems], mu, tol) if have_all else None
     needed = any(r.beta > 0 for r in results)
     required = None
     if have_all:

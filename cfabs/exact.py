@@ -256,7 +256,7 @@ def network_lmi(net: Any, G: RMatrix | None, certs: list[Certificate], mu: np.nd
         return reduced
     if G is None:
         return ExactOutcome("not_attempted", detail=(
-            f"network matrix of dimension {net.G_aux.shape[1]} > {EXACT_DENSE_MAX} without an exact eigenvalue "
+            f"network matrix of dimension {net.G_net.shape[1]} > {EXACT_DENSE_MAX} without an exact eigenvalue "
             "reduction (identical scalar subsystems with G_a = d I + o (J − I))"))
     return dense_network_lmi(G, certs, mu, reading)
 
@@ -289,7 +289,7 @@ def _reduced_network(net: Any, certs: list[Certificate], mu: np.ndarray, reading
     iff p(λ) ≤ 0 at both eigenvalues. None when the reduction does not apply.
     """
     N = len(certs)
-    if N < 2 or net.G_sparse.shape != (N, N):  # the shape first: no dense G_a of a network this cannot reduce
+    if N < 2 or net.G_net.shape != (N, N):  # the shape first: no dense G_a of a network this cannot reduce
         return None
     G = np.asarray(net.G_aux, dtype=float)
     xs = [_network_blocks(c) for c in certs]

@@ -10,18 +10,18 @@ M > 1 uses the absorbed form: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M with its
 diagonal blocks set to zero, B_i unchanged. Convention 1: subsystem i's
 aggregated noise is Gaussian with covariance Σ_i = Σ_{n<M} (Φ^n R̄)_i (Φ^n R̄)_iᵀ.
 Convention 3: W̃_i is the interval hull of (G_a)_i · ∏X_j. The network-sized matrices
-(Φ, B̄, R̄, G_a, Φ^M) are scipy.sparse CSR, built per group of equal-shape blocks; the dense
-``G_aux``, ``Phi``, ... of :class:`LiftedNetwork` are formed only when asked for (small networks).
+(Φ, B̄, R̄, G_a, Φ^M) are dense for networks of at most DENSE_LIFT_MAX_STATES states (no
+scipy.sparse import: start-up time), else scipy.sparse CSR built per group of equal-shape blocks;
+:class:`LiftedNetwork` gives either form of each on demand.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from .errors import ExactGridError, InternalError, LiftingError, SpecError, SpecIssue
 from .grid import (
@@ -37,7 +37,13 @@ from .grid import (
 )
 from .nonlinear import evaluate_input_map
 from .spec import Certificate, DisturbancePoints, InputPoints, Nonlinear, Spec, interval_image, state_box
-from .spec.network import as_csr, to_dense
+from .spec.network import all_finite, as_csr, issparse, to_dense
+
+if TYPE_CHECKING:
+    import scipy.sparse as sp
+
+#: networks of at most this many states (Σ n_i) with a dense G are lifted with dense matrices
+DENSE_LIFT_MAX_STATES = 512
 
 
 @dataclass(frozen=True)
@@ -169,45 +175,71 @@ class AuxSubsystem:
 class LiftedNetwork:
     """The auxiliary network: subsystems, G_a, and the one-step data to simulate it.
 
-    The ``*_sparse`` fields are CSR; ``G_aux``, ``Phi``, ``Bbar`` and ``Rbar`` are their dense
-    forms, computed on first use (avoid them for large networks).
+    The ``*_net`` fields are as lifted: dense ndarrays for a small network, CSR for a large one
+    (module docstring). ``*_sparse`` are their CSR forms, ``G_aux``, ``Phi``, ``Bbar`` and ``Rbar``
+    their dense forms, computed on first use (avoid the dense ones for large networks).
     """
 
     spec: Spec
     M: int
     subsystems: list[AuxSubsystem]
-    G_sparse: sp.csr_matrix
-    Phi_sparse: sp.csr_matrix
-    Bbar_sparse: sp.csr_matrix
-    Rbar_sparse: sp.csr_matrix
+    G_net: Any  # G_a
+    Phi_net: Any  # Φ = Ā + D̄ G
+    Bbar_net: Any  # B̄
+    Rbar_net: Any  # R̄
     state_offsets: np.ndarray
     internal_offsets: np.ndarray
     cbar: np.ndarray | None = None  # c̄ = (c_1; ...; c_N), the one-step constant; None: zero
 
+    @property
+    def sparse(self) -> bool:
+        """Whether the network was lifted with CSR matrices (a large network)."""
+        return issparse(self.Phi_net)
+
+    @cached_property
+    def G_sparse(self) -> sp.csr_matrix:
+        """G_a, CSR."""
+        return as_csr(self.G_net)
+
+    @cached_property
+    def Phi_sparse(self) -> sp.csr_matrix:
+        """Φ = Ā + D̄ G, CSR."""
+        return as_csr(self.Phi_net)
+
+    @cached_property
+    def Bbar_sparse(self) -> sp.csr_matrix:
+        """B̄, CSR."""
+        return as_csr(self.Bbar_net)
+
+    @cached_property
+    def Rbar_sparse(self) -> sp.csr_matrix:
+        """R̄, CSR."""
+        return as_csr(self.Rbar_net)
+
     @cached_property
     def G_aux(self) -> np.ndarray:
         """G_a, dense."""
-        return to_dense(self.G_sparse)
+        return to_dense(self.G_net)
 
     @cached_property
     def Phi(self) -> np.ndarray:
         """Φ = Ā + D̄ G, dense."""
-        return to_dense(self.Phi_sparse)
+        return to_dense(self.Phi_net)
 
     @cached_property
     def Bbar(self) -> np.ndarray:
         """B̄, dense."""
-        return to_dense(self.Bbar_sparse)
+        return to_dense(self.Bbar_net)
 
     @cached_property
     def Rbar(self) -> np.ndarray:
         """R̄, dense."""
-        return to_dense(self.Rbar_sparse)
+        return to_dense(self.Rbar_net)
 
     @property
     def constant(self) -> np.ndarray:
         """c̄, the one-step constant of the network (zero when the spec has none)."""
-        return np.zeros(self.Phi_sparse.shape[0]) if self.cbar is None else self.cbar
+        return np.zeros(self.Phi_net.shape[0]) if self.cbar is None else self.cbar
 
     @property
     def N(self) -> int:
@@ -215,6 +247,10 @@ class LiftedNetwork:
 
     def noise_maps_sparse(self) -> list[sp.csr_matrix]:
         """[Φ^0 R̄, ..., Φ^{M-1} R̄] (CSR): ς(k+M-1-n) enters x(k+M) through the n-th map."""
+        if not self.sparse:
+            return [as_csr(m) for m in self.noise_maps()]
+        import scipy.sparse as sp
+
         out = [self.Rbar_sparse]
         for _ in range(self.M - 1):
             out.append(sp.csr_matrix(self.Phi_sparse @ out[-1]))
@@ -222,7 +258,12 @@ class LiftedNetwork:
 
     def noise_maps(self) -> list[np.ndarray]:
         """:meth:`noise_maps_sparse`, dense."""
-        return [to_dense(m) for m in self.noise_maps_sparse()]
+        if self.sparse:
+            return [to_dense(m) for m in self.noise_maps_sparse()]
+        out = [self.Rbar]
+        for _ in range(self.M - 1):
+            out.append(self.Phi @ out[-1] + 0.0)  # + 0.0: no -0.0 where the CSR product has no entry
+        return out
 
     def to_dict(self, quantization: Quantization = "radius") -> dict[str, Any]:
         """JSON-ready summary: the same ``subsystems`` and ``network`` fields as ``check --json``."""
@@ -231,7 +272,7 @@ class LiftedNetwork:
             "name": self.spec.name,
             "M": self.M,
             "subsystems": [a.to_dict(quantization) for a in self.subsystems],
-            "network": {"G_aux": matrix_json(self.G_sparse), "monolithic_entries_log10": self.monolithic_entries_log10()},
+            "network": {"G_aux": matrix_json(self.G_net), "monolithic_entries_log10": self.monolithic_entries_log10()},
         }
 
     def monolithic_entries_log10(self) -> float:
@@ -243,10 +284,13 @@ class LiftedNetwork:
 JSON_DENSE_MAX = 10**6
 
 
-def matrix_json(G: sp.spmatrix) -> Any:
-    """A network matrix for ``--json``: nested lists, or ``{shape, rows, cols, values}`` (COO) above JSON_DENSE_MAX entries."""
+def matrix_json(G: Any) -> Any:
+    """A network matrix (dense or sparse) for ``--json``: nested lists, or ``{shape, rows, cols, values}`` (COO)
+    above JSON_DENSE_MAX entries."""
     if G.shape[0] * G.shape[1] <= JSON_DENSE_MAX:
         return to_dense(G).tolist()
+    import scipy.sparse as sp
+
     C = sp.coo_matrix(G)
     return {"shape": list(C.shape), "rows": C.row.tolist(), "cols": C.col.tolist(), "values": C.data.tolist()}
 
@@ -254,7 +298,20 @@ def matrix_json(G: sp.spmatrix) -> Any:
 def block_diag(mats: list[np.ndarray]) -> np.ndarray:
     """The block-diagonal matrix of 2-D blocks (as ``scipy.linalg.block_diag``), dense."""
     blocks = [np.atleast_2d(np.asarray(m, dtype=float)) for m in mats]
-    return to_dense(block_diag_csr(blocks, [b.shape[0] for b in blocks], [b.shape[1] for b in blocks]))
+    return block_diag_dense(blocks, [b.shape[0] for b in blocks], [b.shape[1] for b in blocks])
+
+
+def block_diag_dense(mats: list[np.ndarray], rows: list[int] | np.ndarray, cols: list[int] | np.ndarray) -> np.ndarray:
+    """The dense block-diagonal matrix of ``mats[i]`` (r_i x c_i; empty blocks only shift the offsets)."""
+    r = np.asarray(rows, dtype=np.int64)
+    c = np.asarray(cols, dtype=np.int64)
+    ro = np.concatenate([[0], np.cumsum(r)])
+    co = np.concatenate([[0], np.cumsum(c)])
+    out = np.zeros((int(ro[-1]), int(co[-1])))
+    for i, (ri, ci) in enumerate(zip(r.tolist(), c.tolist())):
+        if ri and ci:
+            out[ro[i]:ro[i + 1], co[i]:co[i + 1]] = np.asarray(mats[i], dtype=float).reshape(ri, ci)
+    return out + 0.0  # + 0.0: a -0.0 entry reads 0.0, as the CSR form (which drops stored zeros) gives
 
 
 def block_diag_csr(mats: list[np.ndarray], rows: list[int] | np.ndarray, cols: list[int] | np.ndarray,
@@ -263,6 +320,8 @@ def block_diag_csr(mats: list[np.ndarray], rows: list[int] | np.ndarray, cols: l
 
     Empty blocks (r_i or c_i zero) only shift the offsets; stored zeros are dropped.
     """
+    import scipy.sparse as sp
+
     r = np.asarray(rows, dtype=np.int64)
     c = np.asarray(cols, dtype=np.int64)
     ro = np.concatenate([[0], np.cumsum(r)])
@@ -289,6 +348,8 @@ def block_diag_csr(mats: list[np.ndarray], rows: list[int] | np.ndarray, cols: l
 
 def diagonal_blocks(S: sp.spmatrix, offsets: np.ndarray) -> list[np.ndarray]:
     """The square diagonal blocks S[o_i:o_{i+1}, o_i:o_{i+1}] of a sparse matrix, dense, without a per-block slice."""
+    import scipy.sparse as sp
+
     n = np.diff(offsets).astype(np.int64)
     owner = np.repeat(np.arange(n.size), n)
     sq = np.concatenate([[0], np.cumsum(n * n)]).astype(np.int64)
@@ -332,13 +393,21 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
                                            f"nonlinear subsystems need M = 1, found M = {M}")], _src(spec))
     ns = [s.n for s in subs]
     xo = np.concatenate([[0], np.cumsum(ns)]).astype(int)
-    Abar = block_diag_csr([s.A for s in subs], ns, ns)
-    Dbar = block_diag_csr([s.D_matrix for s in subs], ns, [s.p for s in subs])
-    Bbar = block_diag_csr([s.B if s.B is not None else np.zeros((s.n, 0)) for s in subs], ns,
-                          [s.B.shape[1] if s.B is not None else 0 for s in subs])
-    Rbar = block_diag_csr([s.R for s in subs], ns, [s.R.shape[1] for s in subs])
-    G = as_csr(spec.G)
-    Phi = sp.csr_matrix(Abar + Dbar @ G)
+    dense = not issparse(spec.G) and sum(ns) <= DENSE_LIFT_MAX_STATES
+    blocks = block_diag_dense if dense else block_diag_csr
+    Abar = blocks([s.A for s in subs], ns, ns)
+    Dbar = blocks([s.D_matrix for s in subs], ns, [s.p for s in subs])
+    Bbar = blocks([s.B if s.B is not None else np.zeros((s.n, 0)) for s in subs], ns,
+                  [s.B.shape[1] if s.B is not None else 0 for s in subs])
+    Rbar = blocks([s.R for s in subs], ns, [s.R.shape[1] for s in subs])
+    if dense:
+        G: Any = to_dense(spec.G) + 0.0  # a copy of the spec's G; + 0.0: no -0.0 entries (as CSR)
+        Phi: Any = Abar + Dbar @ G + 0.0  # + 0.0: no -0.0 where the CSR product has no entry
+    else:
+        import scipy.sparse as sp
+
+        G = as_csr(spec.G)
+        Phi = sp.csr_matrix(Abar + Dbar @ G)
     cbar = np.concatenate([s.constant for s in subs]) if subs else np.zeros(0)
     if M == 1:
         G_aux = G
@@ -351,7 +420,7 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
     with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported just below
         covs = _noise_covariances(Phi, Rbar, xo, M)
         c_lift = _lifted_constant(Phi, cbar, M)
-    if not (np.all(np.isfinite(G_aux.data)) and all(np.all(np.isfinite(A)) for A in A_aux)
+    if not (all_finite(G_aux) and all(np.all(np.isfinite(A)) for A in A_aux)
             and all(np.all(np.isfinite(c)) for c in covs) and np.all(np.isfinite(c_lift))):
         raise LiftingError([spec.issue(("M",), f"the {M}-step lifting overflows: (Ā + D̄G)^{M} or the aggregated noise "
                                                "has entries beyond the floating-point range; rescale the model "
@@ -381,8 +450,8 @@ def _lift(spec: Spec, M: int) -> LiftedNetwork:
         ))
     if issues:
         raise SpecError(issues, _src(spec))
-    return LiftedNetwork(spec=spec, M=M, subsystems=aux, G_sparse=G_aux, Phi_sparse=Phi, Bbar_sparse=Bbar,
-                         Rbar_sparse=Rbar, state_offsets=xo, internal_offsets=wo, cbar=cbar if np.any(cbar) else None)
+    return LiftedNetwork(spec=spec, M=M, subsystems=aux, G_net=G_aux, Phi_net=Phi, Bbar_net=Bbar,
+                         Rbar_net=Rbar, state_offsets=xo, internal_offsets=wo, cbar=cbar if np.any(cbar) else None)
 
 
 def _disturbance(s: Any) -> dict[str, Any]:
@@ -416,32 +485,48 @@ def _inputs(spec: Spec, i: int) -> tuple[np.ndarray, np.ndarray | SpecIssue]:
     return points, images
 
 
-def _absorbed(Phi: sp.csr_matrix, subs: list[Any], xo: np.ndarray,
-              M: int) -> tuple[list[np.ndarray], list[np.ndarray], sp.csr_matrix, list[int]]:
-    """Convention 2 for M > 1: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M without diagonal blocks (sparse Φ^M).
+def _absorbed(Phi: Any, subs: list[Any], xo: np.ndarray,
+              M: int) -> tuple[list[np.ndarray], list[np.ndarray], Any, list[int]]:
+    """Convention 2 for M > 1: Ã_i = (Φ^M)_ii, D̃_i = I, G_a = Φ^M without diagonal blocks (Φ dense or CSR).
 
     A subsystem without internal inputs (p_i = 0) has Φ's i-th block row [0 .. A_i .. 0], so its rows
     of Φ^M are A_i^M e_i: its G_a rows vanish and it keeps p' = 0 (D̃_i is n x 0).
     """
-    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by the caller
-        PhiM = sp.csr_matrix(Phi)
-        for _ in range(M - 1):
-            PhiM = sp.csr_matrix(PhiM @ Phi)
-    A_aux = diagonal_blocks(PhiM, xo)
     ns = np.diff(xo).astype(np.int64)
     owner = np.repeat(np.arange(ns.size), ns)
     coupled = np.array([s.p > 0 for s in subs], dtype=bool)
-    new_row = np.cumsum(coupled[owner]) - 1  # row of Φ^M -> row of G_a (rows of uncoupled subsystems dropped)
-    C = sp.coo_matrix(PhiM)
-    keep = (owner[C.row] != owner[C.col]) & coupled[owner[C.row]]
-    n_rows = int(coupled[owner].sum())
-    G_aux = sp.csr_matrix((C.data[keep], (new_row[C.row[keep]], C.col[keep])), shape=(n_rows, Phi.shape[1]))
+    if issparse(Phi):
+        A_aux, G_aux = _absorbed_sparse(Phi, xo, M, owner, coupled)
+    else:
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by the caller
+            PhiM = Phi
+            for _ in range(M - 1):
+                PhiM = PhiM @ Phi + 0.0  # + 0.0: no -0.0 where the CSR product has no entry
+        A_aux = [PhiM[xo[i]:xo[i + 1], xo[i]:xo[i + 1]].copy() for i in range(ns.size)]
+        G_aux = np.where(owner[:, None] == owner[None, :], 0.0, PhiM)[coupled[owner]]
     D_aux = [np.eye(s.n) if s.p else np.zeros((s.n, 0)) for s in subs]
     ps = [s.n if s.p else 0 for s in subs]
     return A_aux, D_aux, G_aux, ps
 
 
-def _lifted_constant(Phi: sp.csr_matrix, cbar: np.ndarray, M: int) -> np.ndarray:
+def _absorbed_sparse(Phi: sp.csr_matrix, xo: np.ndarray, M: int, owner: np.ndarray,
+                     coupled: np.ndarray) -> tuple[list[np.ndarray], sp.csr_matrix]:
+    """(Ã_i, G_a) of :func:`_absorbed` from the sparse Φ^M."""
+    import scipy.sparse as sp
+
+    with np.errstate(over="ignore", invalid="ignore"):  # an overflow is reported by the caller
+        PhiM = sp.csr_matrix(Phi)
+        for _ in range(M - 1):
+            PhiM = sp.csr_matrix(PhiM @ Phi)
+    A_aux = diagonal_blocks(PhiM, xo)
+    new_row = np.cumsum(coupled[owner]) - 1  # row of Φ^M -> row of G_a (rows of uncoupled subsystems dropped)
+    C = sp.coo_matrix(PhiM)
+    keep = (owner[C.row] != owner[C.col]) & coupled[owner[C.row]]
+    n_rows = int(coupled[owner].sum())
+    return A_aux, sp.csr_matrix((C.data[keep], (new_row[C.row[keep]], C.col[keep])), shape=(n_rows, Phi.shape[1]))
+
+
+def _lifted_constant(Phi: Any, cbar: np.ndarray, M: int) -> np.ndarray:
     """Σ_{n<M} Φ^n c̄: the constant collected over one M-step (docs/derivations.md §12)."""
     out = np.zeros_like(cbar)
     T = cbar.copy()
@@ -451,8 +536,20 @@ def _lifted_constant(Phi: sp.csr_matrix, cbar: np.ndarray, M: int) -> np.ndarray
     return out
 
 
-def _noise_covariances(Phi: sp.csr_matrix, Rbar: sp.csr_matrix, xo: np.ndarray, M: int) -> list[np.ndarray]:
+def _noise_covariances(Phi: Any, Rbar: Any, xo: np.ndarray, M: int) -> list[np.ndarray]:
     """Σ_i = Σ_{n<M} (Φ^n R̄)_i (Φ^n R̄)_iᵀ: the aggregated noise covariance of each subsystem (convention 1)."""
+    if not issparse(Phi):
+        blocks = [np.zeros((int(xo[i + 1] - xo[i]),) * 2) for i in range(len(xo) - 1)]
+        T = Rbar
+        for n in range(M):
+            if n:
+                T = Phi @ T + 0.0
+            for i, S in enumerate(blocks):
+                Ti = T[xo[i]:xo[i + 1]]
+                S += Ti @ Ti.T
+        return [S + 0.0 for S in blocks]
+    import scipy.sparse as sp
+
     T = Rbar
     total = sp.csr_matrix(T @ T.T)
     for _ in range(M - 1):
@@ -461,7 +558,7 @@ def _noise_covariances(Phi: sp.csr_matrix, Rbar: sp.csr_matrix, xo: np.ndarray, 
     return diagonal_blocks(total, xo)
 
 
-def _internal_grid(spec: Spec, i: int, p: int, W: np.ndarray, G_aux: sp.csr_matrix, rows: slice,
+def _internal_grid(spec: Spec, i: int, p: int, W: np.ndarray, G_aux: Any, rows: slice,
                    state_grids: list[BoxGrid]) -> InternalGrid | SpecIssue:
     """Subsystem i's internal grid (convention 3 or 5), or the located problem."""
     s = spec.subsystems[i]

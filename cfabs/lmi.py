@@ -21,12 +21,11 @@ from dataclasses import dataclass
 from typing import Any, Literal
 
 import numpy as np
-import scipy.sparse as sp
 
 from .errors import CertificateError, InternalError
 from .lift import AuxSubsystem, block_diag
 from .spec import Certificate, Nonlinear
-from .spec.network import as_csr, to_dense
+from .spec.network import as_csr, issparse, to_dense
 
 Status = Literal["holds", "fails", "inconclusive"]
 
@@ -199,7 +198,7 @@ def network_lmi(G_aux: Any, certs: list[Certificate], mu: np.ndarray, tol: float
     """
     scale = _network_scale(G_aux, certs, mu)
     dim = G_aux.shape[1]
-    nnz = G_aux.nnz if sp.issparse(G_aux) else np.count_nonzero(G_aux)
+    nnz = G_aux.nnz if issparse(G_aux) else np.count_nonzero(G_aux)
     sparse = dim > SPARSE_MIN_DIM and nnz <= SPARSE_MAX_DENSITY * G_aux.shape[0] * G_aux.shape[1]
     if method == "sparse" or (method == "auto" and sparse):
         from .sparse_lmi import decide as decide_sparse  # qdldl only for large sparse networks
@@ -225,7 +224,7 @@ def abs_norm_bound(G: Any) -> float:
     """sqrt(‖G‖₁ ‖G‖∞) >= ‖G‖₂ (G dense or sparse; dense G over blocks of rows, no dense |G| of a large network)."""
     if G.shape[0] * G.shape[1] == 0:
         return 0.0
-    if sp.issparse(G):
+    if issparse(G):
         A = abs(as_csr(G))
         return math.sqrt(float(np.max(A.sum(axis=0))) * float(np.max(A.sum(axis=1))))
     col = np.zeros(G.shape[1])

@@ -9,6 +9,7 @@ import typer
 
 from ..lift import lift
 from ..spec import load_spec
+from ..spec.network import nonzeros
 from .outcome import Outcome
 from .render import fit_table, fmt_box, fmt_count, fmt_matrix, print_json, stdout_console
 
@@ -39,9 +40,9 @@ def run(
     fit_table(console, f"{spec} — M = {net.M}, {net.N} subsystems", columns, rows,
               legend={"Σ": "noise covariance", "n_x, n_u, n_w": "grid points of state, input, internal input",
                       "entries": "MDP probabilities n_x·n_u·n_w·(n_x + 1)"}, narrow_hint="--json shows them")
-    G = net.G_sparse  # the dense G_a only when it is small enough to print
+    G = net.G_net  # dense or CSR; the dense G_a only when it is small enough to print
     shown = fmt_matrix(net.G_aux, max_entries=16) if G.shape[0] * G.shape[1] <= 16 else f"<{G.shape[0]}x{G.shape[1]}>"
-    console.print(f"  G_a: {shown}  (nonzeros: {G.count_nonzero():,})")
+    console.print(f"  G_a: {shown}  (nonzeros: {nonzeros(G):,})")
     total = sum(a.mdp_entries() for a in net.subsystems)
     console.print(f"  compositional MDP entries: {fmt_count(total)};  monolithic MDP entries: 10^{net.monolithic_entries_log10():.2f}")
     return None

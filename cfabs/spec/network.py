@@ -4,17 +4,18 @@
 generated (ring, graph Laplacian); the entries it stores are checked against
 :class:`SpecLimits` before it is allocated or read. Up to DENSE_COUPLING_MAX entries
 (rows x columns) G is a dense ndarray, beyond it a ``scipy.sparse.csr_matrix``
-(large networks: ``as_csr`` gives the sparse form of either).
+(large networks: ``as_csr`` gives the sparse form of either). scipy.sparse is imported only
+when a matrix is large or sparse (a small spec is read and checked without it: start-up time).
 """
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Sequence
 from pathlib import Path as FsPath
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import scipy.sparse as sp
 
 from ..errors import SpecIssue
 from .limits import SpecLimits
@@ -24,14 +25,24 @@ from .types import FloatArray
 from .yaml_source import Path
 
 if TYPE_CHECKING:
+    import scipy.sparse as sp
+
     from .model import Spec
 
 #: couplings of at most this many entries (rows x columns) are kept dense, larger ones sparse
 DENSE_COUPLING_MAX = 2**22
 
 
+def issparse(G: Any) -> bool:
+    """Whether ``G`` is a scipy.sparse matrix, without importing scipy.sparse (no matrix is sparse before it is)."""
+    mod = sys.modules.get("scipy.sparse")
+    return mod is not None and bool(mod.issparse(G))
+
+
 def as_csr(G: Any) -> sp.csr_matrix:
     """The CSR form of a dense or sparse matrix (the same object when it already is one)."""
+    import scipy.sparse as sp
+
     if isinstance(G, sp.csr_matrix):
         return G
     return sp.csr_matrix(G, dtype=float)
@@ -39,13 +50,18 @@ def as_csr(G: Any) -> sp.csr_matrix:
 
 def to_dense(G: Any) -> FloatArray:
     """The dense ndarray of a dense or sparse matrix."""
-    out: FloatArray = G.toarray() if sp.issparse(G) else np.asarray(G, dtype=float)
+    out: FloatArray = G.toarray() if issparse(G) else np.asarray(G, dtype=float)
     return out
+
+
+def nonzeros(G: Any) -> int:
+    """The number of nonzero entries of a dense or sparse matrix."""
+    return int(G.count_nonzero() if issparse(G) else np.count_nonzero(G))
 
 
 def all_finite(G: Any) -> bool:
     """Whether every stored entry of a dense or sparse matrix is finite."""
-    return bool(np.all(np.isfinite(G.data if sp.issparse(G) else G)))
+    return bool(np.all(np.isfinite(G.data if issparse(G) else G)))
 
 
 def _storage(G: Any) -> Any:
@@ -57,26 +73,38 @@ def _storage(G: Any) -> Any:
 
 
 def graph_laplacian(graph: str, N: int) -> FloatArray:
-    """Laplacian L = Deg - Adj of an undirected graph on N nodes (dense; :func:`laplacian_sparse`)."""
-    return to_dense(laplacian_sparse(graph, N))
+    """Laplacian L = Deg - Adj of an undirected graph on N nodes, dense (:func:`laplacian_sparse`)."""
+    r, c = _graph_edges(graph, N)
+    L = np.zeros((N, N))
+    L[r, c] = -1.0
+    L[c, r] = -1.0
+    L[np.arange(N), np.arange(N)] = np.count_nonzero(L, axis=1)  # the degrees
+    return L
 
 
-def laplacian_sparse(graph: str, N: int) -> sp.csr_matrix:
-    """Laplacian L = Deg - Adj of an undirected graph on N nodes, as a CSR matrix."""
+def _graph_edges(graph: str, N: int) -> tuple[np.ndarray, np.ndarray]:
+    """The edges (r_k, c_k), r_k < c_k, of the complete, cycle, path or star graph on N nodes."""
     if graph == "complete":
-        adj = sp.csr_matrix(np.ones((N, N)) - np.eye(N))
-    elif graph in ("cycle", "path"):
+        r, c = np.triu_indices(N, 1)
+        return r, c
+    if graph in ("cycle", "path"):
         i = np.arange(N - 1)
         r, c = i, i + 1
         if graph == "cycle" and N > 2:
             r, c = np.append(r, 0), np.append(c, N - 1)
-        adj = sp.csr_matrix((np.ones(2 * r.size), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(N, N))
-    elif graph == "star":
+        return r, c
+    if graph == "star":
         k = np.arange(1, N)
-        adj = sp.csr_matrix((np.ones(2 * k.size), (np.concatenate([np.zeros_like(k), k]), np.concatenate([k, np.zeros_like(k)]))),
-                            shape=(N, N))
-    else:  # pragma: no cover - guarded by the model
-        raise ValueError(graph)
+        return np.zeros_like(k), k
+    raise ValueError(graph)  # pragma: no cover - guarded by the model
+
+
+def laplacian_sparse(graph: str, N: int) -> sp.csr_matrix:
+    """Laplacian L = Deg - Adj of an undirected graph on N nodes, as a CSR matrix."""
+    import scipy.sparse as sp
+
+    r, c = _graph_edges(graph, N)
+    adj = sp.csr_matrix((np.ones(2 * r.size), (np.concatenate([r, c]), np.concatenate([c, r]))), shape=(N, N))
     return sp.csr_matrix(sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj)
 
 
@@ -102,6 +130,8 @@ def read_coupling_file(path: FsPath, max_entries: int | None = None, dense: bool
 
     Refuses files of more than ``max_entries`` entries (rows x columns) before reading them.
     """
+    import scipy.sparse as sp
+
     suffix = path.suffix.lower()
     limit = DENSE_COUPLING_MAX
 
@@ -171,8 +201,14 @@ def _ring(gain: float, subs: Sequence[Subsystem], ns: list[int], ps: list[int], 
     owner = np.repeat(np.arange(N), n[pred])
     k = np.arange(int(n[pred].sum())) - np.repeat(np.cumsum(n[pred]) - n[pred], n[pred])
     rows, cols = wo[owner] + k, xo[pred[owner]] + k
-    G = sp.csr_matrix((np.full(rows.size, gain), (rows, cols)), shape=(int(wo[-1]), int(xo[-1])))
-    return _storage(G), []
+    shape = (int(wo[-1]), int(xo[-1]))
+    if shape[0] * shape[1] <= DENSE_COUPLING_MAX:  # small: dense, without scipy.sparse (each (row, col) once)
+        G = np.zeros(shape)
+        G[rows, cols] = gain
+        return G, []
+    import scipy.sparse as sp
+
+    return as_csr(sp.csr_matrix((np.full(rows.size, gain), (rows, cols)), shape=shape)), []
 
 
 def build_coupling(raw: Any, subs: Sequence[Subsystem], source: FsPath | None, issue: Issue,
@@ -203,7 +239,12 @@ def build_coupling(raw: Any, subs: Sequence[Subsystem], source: FsPath | None, i
     if any(n != d for n in ns) or any(p != d for p in ps):
         return None, [issue(path, "laplacian coupling G = -tau * (L kron I) needs every subsystem to have the same "
                                   f"n_i = p_i; found n = {ns[:5]}..., p = {ps[:5]}...")]
-    L = laplacian_sparse(lap["graph"], len(ns))
+    N = len(ns)
+    if (N * d) ** 2 <= DENSE_COUPLING_MAX:  # small: dense, without scipy.sparse
+        return -lap["tau"] * np.kron(graph_laplacian(lap["graph"], N), np.eye(d)) + 0.0, []  # + 0.0: no -0.0 entries
+    import scipy.sparse as sp
+
+    L = laplacian_sparse(lap["graph"], N)
     return _storage(sp.csr_matrix(-lap["tau"] * sp.kron(L, sp.identity(d), format="csr"))), []
 
 
@@ -213,7 +254,7 @@ def interval_image(G: Any, box: FloatArray) -> FloatArray:
     Returns an array of shape (G.shape[0], 2).
     """
     lo, hi = box[:, 0], box[:, 1]
-    if sp.issparse(G):
+    if issparse(G):
         Gs = as_csr(G)
         Gp, Gm = Gs.maximum(0.0), Gs.minimum(0.0)
         return np.stack([Gp @ lo + Gm @ hi, Gp @ hi + Gm @ lo], axis=1)
