@@ -251,7 +251,7 @@ def well_posed(net: LiftedNetwork, problems: list[str]) -> bool:
     tol = 1e-12 * np.maximum(1.0, rowmax)[owner]
     with np.errstate(invalid="ignore"):  # undeclared W_i are NaN rows: never flagged
         bad = (img[:, 0] < W[:, 0] - tol) | (img[:, 1] > W[:, 1] + tol)
-    for i in np.unique(owner[bad]).tolist():
+    for i in sorted(set(owner[bad].tolist())):  # not np.unique: it imports numpy.ma (start-up)
         s, rows = spec.subsystems[i], owner == i
         problems.append(f"{s.name}: (G)_i * prod X_j = {img[rows].tolist()} is not inside the declared W_i = {W[rows].tolist()}")
     ok = not bool(bad.any())
@@ -266,7 +266,7 @@ def well_posed(net: LiftedNetwork, problems: list[str]) -> bool:
     gtol = 1e-9 * np.maximum(1.0, np.abs(Wt).max(axis=1))
     uncovered = (Wt[:, 0] < reach_lo - gtol) | (Wt[:, 1] > reach_hi + gtol)
     gowner = np.repeat(np.arange(len(grids)), [a.internal_grid.dim for a in grids])
-    for k in np.unique(gowner[uncovered]).tolist():
+    for k in sorted(set(gowner[uncovered].tolist())):
         a, rows = grids[k], gowner == k
         problems.append(f"{a.name}: the internal grid [{reach_lo[rows].tolist()}, {reach_hi[rows].tolist()}] (points ± error "
                         f"bound) does not cover W̃ = {a.internal_set.tolist()}")

@@ -11,15 +11,18 @@ from __future__ import annotations
 
 import os
 import tempfile
-import xml.etree.ElementTree as ET
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .check import CheckReport, SubsystemCheck
 from .errors import SpecError
 from .lmi import Outcome
 from .spec import Spec
+
+if TYPE_CHECKING:
+    import xml.etree.ElementTree as ET
 
 FAILED = ("fails", "missing", "invalid")  # statuses that are errors; "inconclusive" is a warning
 
@@ -180,6 +183,8 @@ def github_commands(result: SpecResult) -> list[str]:
 
 
 def _properties(parent: ET.Element, props: dict[str, str]) -> None:
+    import xml.etree.ElementTree as ET
+
     if props:
         el = ET.SubElement(parent, "properties")
         for k, v in props.items():
@@ -188,6 +193,8 @@ def _properties(parent: ET.Element, props: dict[str, str]) -> None:
 
 def junit_xml(results: Sequence[SpecResult]) -> str:
     """JUnit XML: one ``testsuite`` per spec, one ``testcase`` per condition (failures carry the message)."""
+    import xml.etree.ElementTree as ET  # here: only --junit needs it (start-up time)
+
     root = ET.Element("testsuites", name="cfabs check")
     totals = {"tests": 0, "failures": 0, "errors": 0, "skipped": 0}
     for r in results:

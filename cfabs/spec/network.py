@@ -294,7 +294,7 @@ def well_posedness_issues(G: Any, subs: Sequence[Subsystem], origin: Sequence[in
     scale = tol * np.maximum(np.maximum(1.0, rowmax), wmax)[owner]
     with np.errstate(invalid="ignore"):
         bad_row = (img[:, 0] < W[:, 0] - scale) | (img[:, 1] > W[:, 1] + scale)  # NaN (undeclared) compares False
-    for i in np.unique(owner[bad_row]):
+    for i in sorted(set(owner[bad_row].tolist())):  # not np.unique: it imports numpy.ma (start-up time)
         s = subs[int(i)]
         rows = np.flatnonzero(owner == i)
         d = int(np.argmax(bad_row[rows]))

@@ -174,6 +174,8 @@ def _grid_issues(s: Subsystem, M: MValue, bad: Callable[[Path, str], None]) -> N
 
 
 def _symmetric(arr: FloatArray) -> bool:
+    if np.array_equal(arr, arr.T):  # exactly symmetric (e.g. 1x1): the tolerance test is not needed
+        return True
     return bool(np.allclose(arr, arr.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(arr).max()))))
 
 
