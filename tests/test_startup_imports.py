@@ -181,3 +181,27 @@ def test_check_of_small_specs_imports_no_scipy_sparse():
             "if m in sys.modules]))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == ["cfabs.check"]  # it did check
+
+
+def test_markup_plain_is_what_rich_prints():
+    """With a ``[``, markup_plain is rich's own plain text (its parser-free path included), on seeded random markup."""
+    import random
+
+    from rich.errors import MarkupError
+    from rich.text import Text
+
+    from cfabs.cli.render import markup_plain
+
+    rng = random.Random(16)
+    pieces = ["[", "]", "/", "\\", "\\\\", "b", "bold", "red", "#f00", "@x", "-0.5", ", ", " ", "0", "\x07", "\t", "=", "["]
+    tried = 0
+    for _ in range(3000):
+        text = "".join(rng.choice(pieces) for _ in range(rng.randint(1, 8)))
+        try:
+            want = Text.from_markup(text, emoji=False).plain
+        except MarkupError:
+            continue
+        tried += 1
+        assert markup_plain(text) == (want if "[" in text else text), repr(text)  # no "[": the text as it is
+    assert tried > 1000
+    assert markup_plain("[-0.05215, 0]") == "[-0.05215, 0]" and markup_plain("[bold]x[/bold] y") == "x y"

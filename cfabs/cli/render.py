@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from rich.cells import cell_len
 from rich.console import Console
+from rich.markup import RE_TAGS
 from rich.text import Text
 
 if TYPE_CHECKING:
@@ -56,8 +57,14 @@ _RICH_ONLY = re.compile(r"[\x00-\x1f\x7f-\x9f]")
 
 
 def markup_plain(markup: str) -> str:
-    """The text rich prints for console markup, styles removed (markup starts with ``[``: else the text itself)."""
-    return Text.from_markup(markup, emoji=False).plain if "[" in markup else markup
+    """The text rich prints for console markup, styles removed.
+
+    Text without a tag (rich's RE_TAGS), an escaped ``\\[`` or a control character rich strips is
+    returned as it is, without rich's parser (a matrix cell such as ``[-0.05, 0]``: start-up time).
+    """
+    if "[" not in markup or not (RE_TAGS.search(markup) or "\\[" in markup or _RICH_ONLY.search(markup)):
+        return markup
+    return Text.from_markup(markup, emoji=False).plain
 
 
 def column_widths(headers: list[str], rows: list[list[str]]) -> list[int]:
