@@ -205,3 +205,41 @@ def test_markup_plain_is_what_rich_prints():
         assert markup_plain(text) == (want if "[" in text else text), repr(text)  # no "[": the text as it is
     assert tried > 1000
     assert markup_plain("[-0.05215, 0]") == "[-0.05215, 0]" and markup_plain("[bold]x[/bold] y") == "x y"
+
+
+def _run_python(code: str, env_value: str | None) -> list:
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k != "PYDANTIC_DISABLE_PLUGINS"}
+    if env_value is not None:
+        env["PYDANTIC_DISABLE_PLUGINS"] = env_value
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+_MAIN_CHECK = ("import sys, json, io, contextlib\nfrom cfabs.cli.main import main\n"
+               f"sys.argv = ['cfabs', 'check', {str(SPECS / 'traffic-ring-50.yaml')!r}]\n"
+               "with contextlib.redirect_stdout(io.StringIO()):\n"
+               "    try:\n        main()\n    except SystemExit as exc:\n        code = exc.code\n"
+               "loader = sys.modules['pydantic.plugin._loader']\n"
+               "print(json.dumps([code, 'importlib.metadata' in sys.modules, hasattr(loader, '__file__')]))")
+
+
+@pytest.mark.parametrize("env_value,stand_in", [(None, True), ("__all__", True), ("true", True), ("some_plugin", False)])
+def test_the_console_script_spares_importlib_metadata_only_with_plugins_off(env_value, stand_in):
+    """`cfabs` (main) checks the spec (exit 0) with pydantic's real plugin loader only when plugins may load."""
+    code, metadata, real_loader = _run_python(_MAIN_CHECK, env_value)
+    assert code == 0
+    assert metadata is not stand_in and real_loader is not stand_in
+
+
+def test_the_plugin_loader_stand_in_hands_over_to_the_real_module():
+    """Plugins off: get_plugins() is (); once the variable no longer says off, or for any other name, the real module."""
+    code = ("import os, sys, json\nfrom cfabs.cli.main import plugin_loader_stand_in, PLUGIN_LOADER\n"
+            "s = plugin_loader_stand_in()\nfrom pydantic.plugin._loader import get_plugins\n"
+            "out = [s is not None, tuple(get_plugins()) == (), 'importlib.metadata' in sys.modules]\n"
+            "group = s.PYDANTIC_ENTRY_POINT_GROUP\n"  # another name: the real module
+            "out += [group, sys.modules[PLUGIN_LOADER] is not s, hasattr(sys.modules[PLUGIN_LOADER], '__file__')]\n"
+            "os.environ['PYDANTIC_DISABLE_PLUGINS'] = ''\n"
+            "out.append(list(get_plugins()) == list(sys.modules[PLUGIN_LOADER].get_plugins()))\nprint(json.dumps(out))")
+    assert _run_python(code, "__all__") == [True, True, False, "pydantic", True, True, True]

@@ -18,7 +18,7 @@ import sys
 import traceback
 from collections.abc import Callable, Iterator, MutableMapping
 from contextlib import contextmanager
-from types import FrameType
+from types import FrameType, ModuleType
 from typing import Annotated, Any, NamedTuple
 
 import typer
@@ -274,6 +274,41 @@ def _options(
 #: pydantic scans every installed package's entry points for plugins when it builds its first validator
 #: (tens of ms per process); the ``cfabs`` command uses none, unless the user's environment names some
 PYDANTIC_PLUGINS_ENV = "PYDANTIC_DISABLE_PLUGINS"
+#: the values of PYDANTIC_PLUGINS_ENV with which pydantic loads no plugin at all
+PLUGINS_OFF = ("__all__", "1", "true")
+PLUGIN_LOADER = "pydantic.plugin._loader"
+
+
+def plugin_loader_stand_in() -> ModuleType | None:
+    """With pydantic's plugins off, stand in for its plugin loader module (returned; None when not installed).
+
+    pydantic calls ``pydantic.plugin._loader.get_plugins()`` for every validator it builds; with plugins
+    off that returns nothing, but importing the module imports importlib.metadata (about 17 ms of a
+    0.3 s start). The stand-in's ``get_plugins()`` returns () while the variable says off; anything
+    else (the variable changed, another attribute) imports the real module, which then replaces it.
+    """
+    if os.environ.get(PYDANTIC_PLUGINS_ENV) not in PLUGINS_OFF or PLUGIN_LOADER in sys.modules:
+        return None
+    stand_in = ModuleType(PLUGIN_LOADER, "cfabs' stand-in for pydantic's plugin loader while plugins are off")
+
+    def real() -> ModuleType:
+        if sys.modules.get(PLUGIN_LOADER) is stand_in:
+            del sys.modules[PLUGIN_LOADER]
+        return importlib.import_module(PLUGIN_LOADER)
+
+    def get_plugins() -> Any:
+        if os.environ.get(PYDANTIC_PLUGINS_ENV) in PLUGINS_OFF:
+            return ()
+        return real().get_plugins()
+
+    def other(name: str) -> Any:  # PEP 562: a module's __getattr__; dunders (the import system asks __path__) are absent
+        if name.startswith("__"):
+            raise AttributeError(name)
+        return getattr(real(), name)
+
+    stand_in.__dict__.update(get_plugins=get_plugins, __getattr__=other)
+    sys.modules[PLUGIN_LOADER] = stand_in
+    return stand_in
 
 
 def main() -> None:
@@ -281,7 +316,9 @@ def main() -> None:
 
     Importing a command allocates much and frees little, so the cyclic garbage collector is off until the
     command runs (``guarded`` then freezes what start-up made and turns it on): about 10% of a start.
+    With the plugins off, :func:`plugin_loader_stand_in` spares the import of importlib.metadata.
     """
     os.environ.setdefault(PYDANTIC_PLUGINS_ENV, "__all__")
+    plugin_loader_stand_in()
     gc.disable()
     app()
