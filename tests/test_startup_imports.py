@@ -243,3 +243,30 @@ def test_the_plugin_loader_stand_in_hands_over_to_the_real_module():
             "os.environ['PYDANTIC_DISABLE_PLUGINS'] = ''\n"
             "out.append(list(get_plugins()) == list(sys.modules[PLUGIN_LOADER].get_plugins()))\nprint(json.dumps(out))")
     assert _run_python(code, "__all__") == [True, True, False, "pydantic", True, True, True]
+
+
+_BLAS = ("import os, sys, json, io, contextlib\nfrom cfabs.cli.main import main\n"
+         "sys.argv = ['cfabs', *json.loads(sys.argv[1])]\n"
+         "with contextlib.redirect_stdout(io.StringIO()):\n"
+         "    try:\n        main()\n    except SystemExit as exc:\n        code = exc.code\n"
+         "tasks = len(os.listdir('/proc/self/task')) if os.path.isdir('/proc/self/task') else None\n"
+         "print(json.dumps([code, os.environ.get('OPENBLAS_NUM_THREADS'), tasks]))")
+
+
+@pytest.mark.parametrize("argv,user,want", [
+    (["check", "traffic-ring-50.yaml"], {}, "1"),
+    (["check", "traffic-ring-50.yaml"], {"OMP_NUM_THREADS": "2"}, None),  # the user's choice stands
+    (["check", "traffic-ring-50.yaml"], {"OPENBLAS_NUM_THREADS": "2"}, "2"),
+    (["lift", "traffic-ring-50.yaml"], {}, None),  # only check asks for one thread
+])
+def test_check_asks_openblas_for_one_thread_unless_the_user_chose(argv, user, want):
+    import os
+
+    env = {k: v for k, v in os.environ.items() if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    args = [str(SPECS / a) if a.endswith(".yaml") else a for a in argv]
+    out = subprocess.run([sys.executable, "-c", _BLAS, json.dumps(args)], capture_output=True, text=True, check=True,
+                         env={**env, **user})
+    code, value, tasks = json.loads(out.stdout.strip().splitlines()[-1])
+    assert code == 0 and value == want
+    if tasks is not None and want == "1":
+        assert tasks == 1  # no OpenBLAS worker thread was started

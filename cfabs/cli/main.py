@@ -112,6 +112,24 @@ class _Commands(MutableMapping[str, Any]):
         return sum(1 for _ in self)
 
 
+#: commands whose matrices are small (or sparse) enough for one BLAS thread: in a short process, starting
+#: OpenBLAS' thread pool costs more (25-60 ms of a 0.3 s `cfabs check` on 2 cores) than it can save
+ONE_BLAS_THREAD = frozenset({"check"})
+#: variables that set the BLAS thread count; when the user sets one, cfabs leaves the choice to them
+BLAS_THREAD_VARS = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def one_blas_thread() -> bool:
+    """Ask OpenBLAS for one thread (``OPENBLAS_NUM_THREADS=1``) unless numpy is loaded or a thread variable is set.
+
+    Returns whether it did. The variable only matters before numpy is imported (OpenBLAS reads it once).
+    """
+    if "numpy" in sys.modules or any(v in os.environ for v in BLAS_THREAD_VARS):
+        return False
+    os.environ["OPENBLAS_NUM_THREADS"] = "1"
+    return True
+
+
 class LazyGroup(TyperGroup):
     """``cfabs``: builds a command (importing its module) only when it runs or shows its own --help.
 
@@ -125,6 +143,8 @@ class LazyGroup(TyperGroup):
         label_params(self.params)
 
     def _build(self, name: str) -> Any:
+        if name in ONE_BLAS_THREAD:
+            one_blas_thread()
         module = importlib.import_module(f"{__package__}.{COMMANDS[name].module}")
         info = CommandInfo(name=name, callback=guarded(module.run), cls=Command)
         return typer.main.get_command_from_info(info, pretty_exceptions_short=False,
