@@ -270,3 +270,34 @@ def test_check_asks_openblas_for_one_thread_unless_the_user_chose(argv, user, wa
     assert code == 0 and value == want
     if tasks is not None and want == "1":
         assert tasks == 1  # no OpenBLAS worker thread was started
+
+
+def test_an_alias_free_yaml_tree_has_at_most_three_nodes_per_character():
+    """The bound that lets load_yaml skip the alias-expansion walk (yaml_source._plainly_small), on seeded random YAML."""
+    import random
+
+    from yaml.nodes import MappingNode, SequenceNode
+
+    from cfabs.errors import SpecError
+    from cfabs.spec.yaml_source import _compose
+
+    def count(node) -> int:
+        if isinstance(node, MappingNode):
+            return 1 + sum(count(k) + count(v) for k, v in node.value)
+        if isinstance(node, SequenceNode):
+            return 1 + sum(count(v) for v in node.value)
+        return 1
+
+    rng = random.Random(7)
+    pieces = ["?", ":", "-", "[", "]", "{", "}", " ", "\n", "a", "1", ",", "- ", ": ", "? ", "\n  ", "'", '"', "#", "&a ", "!"]
+    worst, composed = 0.0, 0
+    for text in ["?", "? ", "-", "- - -", "[[[]]]", "{a: , b: }", *("".join(rng.choice(pieces) for _ in range(rng.randint(1, 10)))
+                                                               for _ in range(6000))]:
+        try:
+            root = _compose(text, None, 32)
+        except SpecError:
+            continue
+        if root is not None:
+            composed += 1
+            worst = max(worst, (count(root) - 1) / len(text))
+    assert composed > 1000 and worst <= 3.0, worst

@@ -287,6 +287,16 @@ def _expanded_size(root: Node, max_nodes: int, max_depth: int) -> SpecIssue | No
     return None
 
 
+def _plainly_small(text: str, max_nodes: int) -> bool:
+    """Whether ``text`` can need no :func:`_expanded_size` walk: no alias (``*``) and too short for max_nodes nodes.
+
+    Without aliases the graph is a tree: its depth is the composer's (which refuses more than max_depth)
+    and its nodes occupy the text; a character starts at most three of them (``?`` alone is a mapping with
+    an empty key and an empty value), so a tree has at most 3 len(text) + 1 nodes.
+    """
+    return "*" not in text and 3 * len(text) + 1 <= max_nodes
+
+
 class _Builder:
     """Plain data from a (size-checked) node graph, with positions and located problems."""
 
@@ -346,9 +356,10 @@ def load_yaml(text: str, source: str | None = None, *, max_nodes: int = 1_000_00
     root = _compose(text, source, max_depth)
     if root is None:
         return None, SourceMap()
-    too_big = _expanded_size(root, max_nodes, max_depth)
-    if too_big is not None:
-        raise SpecError([too_big], source)
+    if not _plainly_small(text, max_nodes):
+        too_big = _expanded_size(root, max_nodes, max_depth)
+        if too_big is not None:
+            raise SpecError([too_big], source)
     builder = _Builder(_Loader("", max_depth))
     data = builder.build(root, ())
     if builder.issues:
