@@ -67,14 +67,20 @@ def x_blocks(cert: Certificate) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return cert.X11, cert.X12, cert.X22
 
 
+def _block2(top: tuple[np.ndarray, np.ndarray], bottom: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """``np.block([[a, b], [c, d]])`` of 2-D blocks (the same copy, without np.block's checks: ~5x faster)."""
+    return np.concatenate([np.concatenate(top, axis=1), np.concatenate(bottom, axis=1)], axis=0)
+
+
 def _sym(X: np.ndarray) -> np.ndarray:
     return 0.5 * (X + X.T)
 
 
 def _norm2(X: np.ndarray) -> float:
+    """‖X‖₂: what ``np.linalg.norm(X, 2)`` computes (the largest singular value), without its dispatch."""
     if X.size == 0:
         return 0.0
-    return float(np.linalg.norm(X, 2))
+    return float(np.linalg.svd(np.asarray(X, dtype=float), compute_uv=False).max())
 
 
 def judge(margin: float, scale: float, dim: int, tol: float = DEFAULT_TOL, detail: str = "") -> Outcome:
@@ -136,10 +142,8 @@ def local_lmi_sides(A: np.ndarray, B: np.ndarray, D: np.ndarray, cert: Certifica
             A = A_eff
     if nonlinear is None:
         Acl = A + B @ K
-        lhs = np.block([[(1 + pi) * Acl.T @ Mt @ Acl, Acl.T @ Mt @ D],
-                        [D.T @ Mt @ Acl, (1 + pi) * D.T @ Mt @ D]])
-        rhs = np.block([[kh * Mt + X22, X21],
-                        [X12, X11]])
+        lhs = _block2(((1 + pi) * Acl.T @ Mt @ Acl, Acl.T @ Mt @ D), (D.T @ Mt @ Acl, (1 + pi) * D.T @ Mt @ D))
+        rhs = _block2((kh * Mt + X22, X21), (X12, X11))
         return _sym(lhs), _sym(rhs)
     E, F = nonlinear.E, nonlinear.F
     q = E.shape[1]

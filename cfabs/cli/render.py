@@ -80,7 +80,7 @@ def table_width(widths: list[int]) -> int:
 def plain_output(console: Console) -> bool:
     """True when rich would print no style at all: no terminal, no forced colour, a Unicode encoding."""
     return (not console.is_terminal and console.color_system is None and not console.legacy_windows
-            and not console.options.ascii_only)
+            and console.encoding.startswith("utf"))  # = not console.options.ascii_only, without measuring the size
 
 
 def emit(console: Console, markup: str) -> None:
