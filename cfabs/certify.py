@@ -540,7 +540,7 @@ def choose_method(spec: Spec, M: int, method: Method, keep: bool,
     net = lift(spec, M=M) if net is None else net
     classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
                        [a.internal_grid.error("radius") for a in net.subsystems])
-    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_aux):
+    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_sparse):
         return "joint"
     if sum(a.n for a in net.subsystems) <= JOINT_MAX_STATES and len(classes) <= JOINT_MAX_CLASSES:
         return "joint"

@@ -106,8 +106,14 @@ def _classes(net: LiftedNetwork, report_q: list[float], report_b: list[float], k
     return list(groups.values())
 
 
-def _is_normal(G: np.ndarray) -> bool:
-    return bool(np.allclose(G.T @ G, G @ G.T, rtol=0, atol=1e-12 * max(1.0, float(np.abs(G).max()) ** 2)))
+def _is_normal(G: Any) -> bool:
+    """GᵀG = GGᵀ to 1e-12 relative (dense or sparse G: no dense copy of a sparse one)."""
+    if G.size == 0:
+        return True
+    D = G.T @ G - G @ G.T
+    scale = max(1.0, float(abs(G).max()) ** 2)
+    worst = float(abs(D).max()) if D.size else 0.0
+    return worst <= 1e-12 * scale
 
 
 class _Problem:

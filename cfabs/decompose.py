@@ -244,18 +244,25 @@ def batches(datas: list[LocalData]) -> list[list[LocalData]]:
 
 
 def score_chunk(chunk: list[list[LocalData]], points: list[Point]) -> np.ndarray:
-    """Objective of every batch at every point (each class's best π of π0 · PI_SCORE); inf where some class is infeasible."""
-    out = np.zeros((len(chunk), len(points)))
-    for i, batch in enumerate(chunk):
-        for d in batch:
+    """Objective share of every class at every point (its best π of π0 · PI_SCORE), one row per class.
+
+    Where a class is infeasible at a point, that point is infinite for the rest of its batch too
+    (the point is out for the network; the remaining solves are skipped).
+    """
+    rows = []
+    for batch in chunk:
+        out = np.zeros((len(batch), len(points)))
+        for i, d in enumerate(batch):
             sdp = _LocalSDP(d)
             for j, pt in enumerate(points):
-                if not math.isfinite(out[i, j]):
+                if i > 0 and not math.isfinite(out[i - 1, j]):
+                    out[i:, j] = math.inf
                     continue
                 vals = [sol.value for sol in (sdp.solve(pt, d.pi0 * f, matrices=False) for f in PI_SCORE)
                         if sol is not None]
-                out[i, j] += min(vals, default=math.inf)
-    return out
+                out[i, j] = min(vals, default=math.inf)
+        rows.append(out)
+    return np.concatenate(rows, axis=0) if rows else np.zeros((0, len(points)))
 
 
 def solve_chunk(chunk: list[list[LocalData]], pt: Point) -> list[LocalSolution | None]:

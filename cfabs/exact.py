@@ -256,7 +256,7 @@ def network_lmi(net: Any, G: RMatrix | None, certs: list[Certificate], mu: np.nd
         return reduced
     if G is None:
         return ExactOutcome("not_attempted", detail=(
-            f"network matrix of dimension {net.G_aux.shape[1]} > {EXACT_DENSE_MAX} without an exact eigenvalue "
+            f"network matrix of dimension {net.G_sparse.shape[1]} > {EXACT_DENSE_MAX} without an exact eigenvalue "
             "reduction (identical scalar subsystems with G_a = d I + o (J − I))"))
     return dense_network_lmi(G, certs, mu, reading)
 
@@ -291,7 +291,7 @@ def _reduced_network(net: Any, certs: list[Certificate], mu: np.ndarray, reading
     N = len(certs)
     if N < 2 or net.G_sparse.shape != (N, N):  # the shape first: no dense G_a of a network this cannot reduce
         return None
-    G = np.asarray(net.G_aux, dtype=float)
+    Gs = net.G_sparse
     xs = [_network_blocks(c) for c in certs]
     if any(X11.shape != (1, 1) or X22.shape != (1, 1) for X11, _, X22 in xs):
         return None
@@ -300,11 +300,19 @@ def _reduced_network(net: Any, certs: list[Certificate], mu: np.ndarray, reading
     if any(not (np.array_equal(X11, r11) and np.array_equal(X12, r12) and np.array_equal(X22, r22))
            for X11, X12, X22 in xs) or not np.all(np.asarray(mu) == mu[0]):
         return None
-    d = G[0, 0]
-    o = G[0, 1]
-    off = G[~np.eye(N, dtype=bool)]
-    if not (np.all(np.diag(G) == d) and np.all(off == o)):
-        return None
+    if Gs.nnz < N * (N - 1):  # some off-diagonal entry is zero, so o = 0: decided without a dense G_a
+        coo = Gs.tocoo()
+        diag = np.asarray(Gs.diagonal(), dtype=float)
+        d, o = float(diag[0]), 0.0
+        if np.any(coo.data[coo.row != coo.col] != 0.0) or not np.all(diag == d):
+            return None
+    else:
+        G = np.asarray(net.G_aux, dtype=float)
+        d = G[0, 0]
+        o = G[0, 1]
+        off = G[~np.eye(N, dtype=bool)]
+        if not (np.all(np.diag(G) == d) and np.all(off == o)):
+            return None
     dq, oq, m = rational(d, reading), rational(o, reading), rational(float(mu[0]), reading)
     x11, x12, x22 = (rational(float(getattr(ref, k)[0, 0]), reading) for k in ("X11", "X12", "X22"))
     for idx, lam in ((0, dq + (N - 1) * oq), (1, dq - oq)):

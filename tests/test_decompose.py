@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+import functools
+import importlib
 import sys
 from pathlib import Path
 
@@ -13,13 +16,17 @@ from hypothesis import strategies as st
 
 import cfabs
 from cfabs.certify import certify, choose_method
-from cfabs.decompose import MARGIN, LocalData, Point, _LocalSDP, local_data
+from cfabs.certify_decomposed import decomposed_search, estimate_total, score_sample
+from cfabs.decompose import MARGIN, LocalData, Point, _LocalSDP, local_data, solve_chunk
 from cfabs.distributed import split
 from cfabs.lmi import local_lmi, network_lmi_matrix
 from cfabs.spec import Certificate
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "bench"))
 from bench_scale import LIMITS, write_network  # noqa: E402
+
+certify_module = importlib.import_module("cfabs.certify")  # the package exports the function under that name
+certify_decomposed = importlib.import_module("cfabs.certify_decomposed")
 
 
 def cvxpy_reference(d: LocalData, pt: Point, pi: float) -> float:
@@ -108,3 +115,72 @@ def test_split_keeps_order() -> None:
     parts = split(items, 4)
     assert [x for p in parts for x in p] == items and len(parts) == 4
     assert max(map(len, parts)) - min(map(len, parts)) <= 1
+
+
+def _datas(pis: list[float], counts: list[int] | None = None) -> list[LocalData]:
+    counts = counts or [1] * len(pis)
+    out = []
+    for pi0, c in zip(pis, counts):
+        d = local_data(np.array([[0.5]]), np.zeros((1, 0)), np.zeros((0, 1)), np.array([[0.2]]), None, 0.01, 0.0,
+                       np.zeros((1, 1)), c)
+        out.append(dataclasses.replace(d, pi0=pi0))
+    return out
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.lists(st.floats(1e-3, 8.0), min_size=1, max_size=60), st.integers(2, 30))
+def test_score_sample_spans_the_classes(pis: list[float], size: int) -> None:
+    datas = _datas(pis)
+    got = score_sample(datas, size)
+    if len(pis) <= size:
+        assert got == list(range(len(pis)))
+        return
+    assert len(got) == size and len(set(got)) == size and got == sorted(got)
+    assert min(pis[k] for k in got) == min(pis) and max(pis[k] for k in got) == max(pis)  # the extremes are in
+
+
+def test_estimate_total_by_hand() -> None:
+    datas = _datas([1.0, 2.0, 3.0, 4.0], counts=[1, 2, 1, 4])  # 8 subsystems
+    v = {0: np.array([1.0, 10.0]), 1: np.array([2.0, 20.0]), 2: np.array([3.0, 30.0]), 3: np.array([5.0, 50.0])}
+    every = estimate_total(datas, v, [0, 1, 2, 3])
+    np.testing.assert_allclose(every, [11.0, 110.0], rtol=1e-15)  # all scored: the plain sum
+    sampled = estimate_total(datas, {0: v[0], 2: v[2]}, [0, 2])  # classes 0 and 2 stand for 2 of 8 subsystems
+    np.testing.assert_allclose(sampled, [(1 + 3) * 8 / 2, (10 + 30) * 8 / 2], rtol=1e-15)
+    failed = estimate_total(datas, {0: v[0], 2: v[2], 3: v[3]}, [0, 2])  # class 3 (4 subsystems) scored itself
+    np.testing.assert_allclose(failed, [(1 + 3) * 4 / 2 + 5, (10 + 30) * 4 / 2 + 50], rtol=1e-15)
+
+
+def test_sampled_search_certifies_and_recovers_from_a_failing_class(tmp_path: Path,
+                                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """A sample of 6 of 24 classes picks the point; a class made to fail there is scored and the point dropped."""
+    spec = cfabs.load_spec(write_network(24, tmp_path), limits=LIMITS)
+    monkeypatch.setattr(certify_module, "decomposed_search", functools.partial(decomposed_search, sample_size=6))
+    res = certify(spec, method="decomposed")
+    assert res.status == "certified" and res.scalars["scored_classes"] == 6
+    first = res.scalars["kappa_hat"], res.scalars["xi"], res.scalars["zeta"]
+    calls = []
+
+    def failing_once(chunk, pt):  # the first solve round reports class 0 infeasible
+        out = solve_chunk(chunk, pt)
+        calls.append(pt)
+        return [None] + out[1:] if len(calls) == 1 else out
+
+    monkeypatch.setattr(certify_decomposed, "solve_chunk", failing_once)
+    again = certify(spec, method="decomposed")
+    assert again.status == "certified" and len(calls) == 2
+    assert again.scalars["scored_classes"] == 6 + (0 not in score_sample_of(spec))
+    assert (again.scalars["kappa_hat"], again.scalars["xi"], again.scalars["zeta"]) != first
+    rep = cfabs.check(cfabs.apply_certificates(spec, again))
+    assert rep.passed
+
+
+def score_sample_of(spec: cfabs.Spec) -> list[int]:
+    from cfabs.certify_sdp import _classes
+    from cfabs.lift import lift
+
+    net = lift(spec, M=1)
+    classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
+                       [a.internal_grid.error("radius") for a in net.subsystems])
+    datas = [local_data(c.aux.A, c.aux.B, np.zeros((c.aux.m, c.aux.n)), c.aux.D, c.aux.nonlinear, c.q, c.beta, c.ee,
+                        len(c.members)) for c in classes]
+    return score_sample(datas, 6)
