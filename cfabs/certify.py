@@ -510,6 +510,8 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
             res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress, net=net)
         total += res.solves
         if res.status == "certified":  # what is written: short decimals that hold exactly
+            if progress is not None:
+                progress("rounding the certificates and verifying them exactly, then the bound")
             res = rounded_exact(res, spec, eps, T, tol)
         if res.status == "certified":
             res.messages = messages + res.messages
@@ -564,6 +566,8 @@ def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: f
         owner = {i: certs[k] for k, c in enumerate(found.classes) for i in c.members}
         lifted = dataclasses.replace(net, spec=candidate, subsystems=[
             dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
+        if progress is not None:
+            progress(f"decomposed: checking the {len(found.classes)} classes' certificates (independent check)")
         rep = check(candidate, tol=tol, lifted=lifted)
         if rep.passed:  # the bound is computed by certify() from the rounded certificates (certify_exact)
             names = net.subsystems

@@ -160,3 +160,29 @@ def test_complete_graph_reduction_matches_dense(kit):
         # G = −0.25 L has eigenvalues 0 and −0.75: p(t) = 2t² − t + x22 ≤ 0 at both iff x22 ≤ −1.875
         p = [2 * t * t - t + x22 for t in (0.0, -0.75)]
         assert red is not None and dense.status == red.status == ("holds" if max(p) <= 0 else "fails")
+
+
+@pytest.mark.parametrize("G, reduces", [([[0.2, 0, 0], [0, 0.2, 0], [0, 0, 0.2]], True),
+                                        ([[0.2, 0, 0], [0, 0.3, 0], [0, 0, 0.2]], False),
+                                        ([[0.2, 0.1, 0], [0, 0.2, 0], [0, 0, 0.2]], False)])
+def test_diagonal_coupling_reduction_is_decided_sparse(kit, G, reduces):
+    """G_a = d I (o = 0) is reduced from the sparse G_a alone; the verdict agrees with the dense LDLᵀ."""
+    def mod(d):
+        node = {"name": "n", "count": 3, "A": [[0.5]], "D": [[1.0]], "R": [[1.0]],
+                "sets": {"state": [[0.0, 1.0]], "internal": [[-1.0, 1.0]]}, "grid": {"state": 0.25, "internal": 0.25},
+                "certificate": {"Mtilde": [[1.0]], "kappa_hat": 0.5, "pi": 1.0, "X11": [[2.0]], "X12": [[-0.5]],
+                                "X22": [[x22]]}}  # noqa: B023
+        d["subsystems"] = [node]
+        d["coupling"] = {"G": G}
+        d["initial_state"] = 0.0
+    for x22 in (0.0, 0.12, 0.13):
+        rep = cfabs.check(cfabs.parse_spec(kit.text(mod)))
+        net = rep.lifted
+        certs = [a.certificate for a in net.subsystems]
+        red = exact._reduced_network(net, certs, rep.mu, "decimal")
+        if not reduces:
+            assert red is None
+            continue
+        dense = exact.dense_network_lmi(exact.rmat(net.G_aux), certs, rep.mu)
+        # p(t) = 2t² − t + x22 at the one eigenvalue t = 0.2: x22 − 0.12 ≤ 0
+        assert red is not None and dense.status == red.status == ("holds" if x22 <= 0.12 else "fails")
