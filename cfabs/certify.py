@@ -510,6 +510,8 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
             res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress, net=net)
         total += res.solves
         if res.status == "certified":  # what is written: short decimals that hold exactly
+            if progress is not None:
+                progress("rounding the certificates and verifying them exactly, then the bound")
             res = rounded_exact(res, spec, eps, T, tol)
         if res.status == "certified":
             res.messages = messages + res.messages
@@ -540,7 +542,7 @@ def choose_method(spec: Spec, M: int, method: Method, keep: bool,
     net = lift(spec, M=M) if net is None else net
     classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
                        [a.internal_grid.error("radius") for a in net.subsystems])
-    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_aux):
+    if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_sparse):
         return "joint"
     if sum(a.n for a in net.subsystems) <= JOINT_MAX_STATES and len(classes) <= JOINT_MAX_CLASSES:
         return "joint"
@@ -564,6 +566,8 @@ def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: f
         owner = {i: certs[k] for k, c in enumerate(found.classes) for i in c.members}
         lifted = dataclasses.replace(net, spec=candidate, subsystems=[
             dataclasses.replace(a, certificate=owner[i]) for i, a in enumerate(net.subsystems)])
+        if progress is not None:
+            progress(f"decomposed: checking the {len(found.classes)} classes' certificates (independent check)")
         rep = check(candidate, tol=tol, lifted=lifted)
         if rep.passed:  # the bound is computed by certify() from the rounded certificates (certify_exact)
             names = net.subsystems
