@@ -6,12 +6,14 @@ The LDLᵀ decision is compared with Sylvester's criterion on all principal mino
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 from fractions import Fraction
 
 import numpy as np
 import pytest
+import scipy.sparse as sp
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -180,9 +182,12 @@ def test_diagonal_coupling_reduction_is_decided_sparse(kit, G, reduces):
         net = rep.lifted
         certs = [a.certificate for a in net.subsystems]
         red = exact._reduced_network(net, certs, rep.mu, "decimal")
+        csr = dataclasses.replace(net, G_net=sp.csr_matrix(np.asarray(net.G_aux)))  # as a large network holds it
+        red_sparse = exact._reduced_network(csr, certs, rep.mu, "decimal")
         if not reduces:
-            assert red is None
+            assert red is None and red_sparse is None
             continue
+        assert red_sparse is not None and red_sparse.status == red.status
         dense = exact.dense_network_lmi(exact.rmat(net.G_aux), certs, rep.mu)
         # p(t) = 2t² − t + x22 at the one eigenvalue t = 0.2: x22 − 0.12 ≤ 0
         assert red is not None and dense.status == red.status == ("holds" if x22 <= 0.12 else "fails")
