@@ -13,6 +13,7 @@ are bench_scale.py's. Needs ~60 GB free disk for N = 100 000 (each run's directo
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import resource
 import shutil
 import subprocess
@@ -78,8 +79,21 @@ def _phases(marks: list[tuple[float, str]], total: float) -> str:
     return f"SDPs on the workers {sdp:.1f} s, the rest (this process) {total - sdp:.1f} s"
 
 
+def _per_worker(plugin: object) -> str:
+    """Compute seconds and tasks per worker from the scheduler's task stream (then cleared)."""
+    secs: dict[str, float] = {}
+    tasks: dict[str, int] = {}
+    for rec in list(plugin.buffer):  # type: ignore[attr-defined]
+        w = str(rec.get("worker"))
+        secs[w] = secs.get(w, 0.0) + sum(s["stop"] - s["start"] for s in rec["startstops"] if s["action"] == "compute")
+        tasks[w] = tasks.get(w, 0) + 1
+    plugin.buffer.clear()  # type: ignore[attr-defined]
+    return ", ".join(f"worker {k + 1}: {secs[w]:.1f} s in {tasks[w]} tasks" for k, w in enumerate(sorted(secs)))
+
+
 def main() -> None:
     import distributed
+    from distributed.diagnostics.task_stream import TaskStreamPlugin
 
     import cfabs
     from cfabs.store import write_abstraction
@@ -97,18 +111,22 @@ def main() -> None:
         d = Path(tmp)
         for N in [int(s) for s in args.sizes.split(",")]:
             t = time.perf_counter()
-            spec = cfabs.load_spec(write_network(N, d), limits=LIMITS)
+            limits = dataclasses.replace(LIMITS, max_spec_bytes=2**31, max_yaml_nodes=10**9)  # 32 MB, 10^7 nodes at 10^5
+            spec = cfabs.load_spec(write_network(N, d), limits=limits)
             print(f"N = {N}: generated and loaded in {time.perf_counter() - t:.1f} s", flush=True)
             for nw in [int(s) for s in args.workers.split(",")]:
                 with distributed.LocalCluster(n_workers=nw, threads_per_worker=1, processes=True,
                                               dashboard_address=None, silence_logs=50) as cluster:
                     addr = cluster.scheduler_address
+                    stream = TaskStreamPlugin(cluster.scheduler, maxlen=10**6)
+                    cluster.scheduler.add_plugin(stream)
                     if not args.skip_certify:
                         with MemoryWatch() as mw:
                             r = _certify(spec, addr)
                         print(f"  certify, {nw} worker(s): {r['seconds']:.1f} s, {r['status']}, bound {r['bound']:.5g}, "
                               f"{r['solves']} solves; least available memory {mw.least:.0f} MiB", flush=True)
                         print(f"      {_phases(r['marks'], r['seconds'])}", flush=True)  # type: ignore[arg-type]
+                        print(f"      tasks: {_per_worker(stream)}", flush=True)
                         for tm, m in r["marks"]:  # type: ignore[attr-defined]
                             print(f"      {tm:8.1f} s  {m}", flush=True)
                     if not args.skip_abstract:
@@ -121,6 +139,7 @@ def main() -> None:
                         shutil.rmtree(out)
                         print(f"  abstract --format {args.format}, {nw} worker(s): {dt:.1f} s, {size}; "
                               f"least available memory {mw.least:.0f} MiB", flush=True)
+                        print(f"      tasks: {_per_worker(stream)}", flush=True)
             print(f"  peak RSS of this process: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB",
                   flush=True)
 
