@@ -21,7 +21,7 @@ sys.path.insert(0, str(ROOT / "bench"))
 from bench_check import machine  # noqa: E402
 from bench_scale import LIMITS, timed, write_network  # noqa: E402
 
-SHIPPED = ("case1-small-noise.yaml", "traffic-ring-50.yaml", "nonlinear-complete-500.yaml")
+SHIPPED = ("case1-unstabilizable.yaml", "traffic-ring-50.yaml", "nonlinear-complete-500.yaml")
 
 
 def _run(path: Path, method: str) -> str:
@@ -42,12 +42,13 @@ def main() -> None:
     ap.add_argument("--sizes", default="6,10,30", help="generated network sizes")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
     ap.add_argument("--no-shipped", action="store_true")
+    ap.add_argument("--shipped", default=",".join(SHIPPED), help="shipped specs (file names under specs/)")
     args = ap.parse_args()
     print(f"machine: {machine()}", flush=True)
     print("| spec | auto picks | joint: bound (time) | decomposed: bound (time) |")
     print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        paths = [] if args.no_shipped else [ROOT / "specs" / s for s in SHIPPED]
+        paths = [] if args.no_shipped else [ROOT / "specs" / s for s in args.shipped.split(",") if s]
         paths += [write_network(int(n), Path(tmp)) for n in args.sizes.split(",") if n]
         for path in paths:
             spec = load_spec(path, limits=LIMITS)
