@@ -143,20 +143,25 @@ def test_bound_does_not_absorb_exactly_holding_margin(kit):
     assert certs[0].kappa_hat == 0.99 and certs[0].X11[0, 0] == 2.025
 
 
-def test_complete_graph_reduction_matches_dense(kit):
-    """The eigenvalue reduction and the dense LDLᵀ agree on a 3-node complete graph."""
+def _three_identical_nodes(kit, G, x22):
+    """Check report of 3 identical scalar nodes (X11 = 2, X12 = −0.5, X22 = x22) coupled by ``G``; its certificates."""
     def mod(d):
         node = {"name": "n", "count": 3, "A": [[0.5]], "D": [[1.0]], "R": [[1.0]],
                 "sets": {"state": [[0.0, 1.0]], "internal": [[-1.0, 1.0]]}, "grid": {"state": 0.25, "internal": 0.25},
                 "certificate": {"Mtilde": [[1.0]], "kappa_hat": 0.5, "pi": 1.0, "X11": [[2.0]], "X12": [[-0.5]],
-                                "X22": [[x22]]}}  # noqa: B023
+                                "X22": [[x22]]}}
         d["subsystems"] = [node]
-        d["coupling"] = {"G": {"laplacian": {"graph": "complete", "tau": 0.25}}}
+        d["coupling"] = {"G": G}
         d["initial_state"] = 0.0
+    rep = cfabs.check(cfabs.parse_spec(kit.text(mod)))
+    return rep, [a.certificate for a in rep.lifted.subsystems]
+
+
+def test_complete_graph_reduction_matches_dense(kit):
+    """The eigenvalue reduction and the dense LDLᵀ agree on a 3-node complete graph."""
     for x22 in (-2.0, -1.875, -1.87, 0.0):
-        rep = cfabs.check(cfabs.parse_spec(kit.text(mod)))
+        rep, certs = _three_identical_nodes(kit, {"laplacian": {"graph": "complete", "tau": 0.25}}, x22)
         net = rep.lifted
-        certs = [a.certificate for a in net.subsystems]
         red = exact._reduced_network(net, certs, rep.mu, "decimal")
         dense = exact.dense_network_lmi(exact.rmat(net.G_aux), certs, rep.mu)
         # G = −0.25 L has eigenvalues 0 and −0.75: p(t) = 2t² − t + x22 ≤ 0 at both iff x22 ≤ −1.875
@@ -169,18 +174,9 @@ def test_complete_graph_reduction_matches_dense(kit):
                                         ([[0.2, 0.1, 0], [0, 0.2, 0], [0, 0, 0.2]], False)])
 def test_diagonal_coupling_reduction_is_decided_sparse(kit, G, reduces):
     """G_a = d I (o = 0) is reduced from the sparse G_a alone; the verdict agrees with the dense LDLᵀ."""
-    def mod(d):
-        node = {"name": "n", "count": 3, "A": [[0.5]], "D": [[1.0]], "R": [[1.0]],
-                "sets": {"state": [[0.0, 1.0]], "internal": [[-1.0, 1.0]]}, "grid": {"state": 0.25, "internal": 0.25},
-                "certificate": {"Mtilde": [[1.0]], "kappa_hat": 0.5, "pi": 1.0, "X11": [[2.0]], "X12": [[-0.5]],
-                                "X22": [[x22]]}}  # noqa: B023
-        d["subsystems"] = [node]
-        d["coupling"] = {"G": G}
-        d["initial_state"] = 0.0
     for x22 in (0.0, 0.12, 0.13):
-        rep = cfabs.check(cfabs.parse_spec(kit.text(mod)))
+        rep, certs = _three_identical_nodes(kit, G, x22)
         net = rep.lifted
-        certs = [a.certificate for a in net.subsystems]
         red = exact._reduced_network(net, certs, rep.mu, "decimal")
         csr = dataclasses.replace(net, G_net=sp.csr_matrix(np.asarray(net.G_aux)))  # as a large network holds it
         red_sparse = exact._reduced_network(csr, certs, rep.mu, "decimal")
