@@ -106,8 +106,7 @@ def main() -> None:
     ap.add_argument("--skip-certify", action="store_true")
     args = ap.parse_args()
     print(f"machine: {machine()}", flush=True)
-    with tempfile.TemporaryDirectory(dir=Path(__file__).resolve().parents[1] / ".bench-tmp"
-                                     if (Path(__file__).resolve().parents[1] / ".bench-tmp").is_dir() else None) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
         for N in [int(s) for s in args.sizes.split(",")]:
             t = time.perf_counter()

@@ -41,14 +41,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="6,10,30", help="generated network sizes")
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per run")
-    ap.add_argument("--no-shipped", action="store_true")
-    ap.add_argument("--shipped", default=",".join(SHIPPED), help="shipped specs (file names under specs/)")
+    ap.add_argument("--shipped", default=",".join(SHIPPED), help="shipped specs (file names under specs/; \"\" for none)")
     args = ap.parse_args()
     print(f"machine: {machine()}", flush=True)
     print("| spec | auto picks | joint: bound (time) | decomposed: bound (time) |")
     print("|---|---|---|---|")
     with tempfile.TemporaryDirectory() as tmp:
-        paths = [] if args.no_shipped else [ROOT / "specs" / s for s in args.shipped.split(",") if s]
+        paths = [ROOT / "specs" / s for s in args.shipped.split(",") if s]
         paths += [write_network(int(n), Path(tmp)) for n in args.sizes.split(",") if n]
         for path in paths:
             spec = load_spec(path, limits=LIMITS)

@@ -26,7 +26,7 @@ from .bound import BoundReport, bound, theorem_bound
 from .certify_decomposed import decomposed_search
 from .certify_exact import exact_summary, rounded_exact
 from .certify_gain import pattern_search
-from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free
+from .certify_sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free, radius_classes
 from .check import CheckReport, check
 from .errors import CertificateError, InternalError, SpecError, UsageError
 from .lift import AuxSubsystem, LiftedNetwork, lift
@@ -502,10 +502,13 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
             and not np.allclose(spec.mu, 1.0):
         raise CertificateError("keeping the given certificates needs network.mu = 1 (certify absorbs the weights "
                                "into the certificates); pass --all to re-optimise every certificate")
+    kept = keep and any(s.certificate is not None for s in spec.subsystems)
     for M in Ms:
         net = lift(spec, M=M)  # once per M: lifting a large network with exact internal grids takes seconds
-        if choose_method(spec, M, method, keep, net=net) == "decomposed":
-            res = certify_decomposed_M(spec, M, eps, T, tol=tol, scheduler=scheduler, progress=progress, net=net)
+        classes = radius_classes(net) if method != "joint" and not kept else None  # once: seconds at N = 10⁵
+        if choose_method(spec, M, method, keep, net=net, classes=classes) == "decomposed":
+            res = certify_decomposed_M(spec, M, eps, T, tol=tol, scheduler=scheduler, progress=progress, net=net,
+                                       classes=classes)
         else:
             res = certify_M(spec, M, eps, T, tol=tol, keep=keep and M == spec.M, progress=progress, net=net)
         total += res.solves
@@ -526,11 +529,11 @@ def certify(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     return CertifyResult(status, last.M, messages=messages, solves=total)
 
 
-def choose_method(spec: Spec, M: int, method: Method, keep: bool,
-                  net: LiftedNetwork | None = None) -> Literal["joint", "decomposed"]:
+def choose_method(spec: Spec, M: int, method: Method, keep: bool, net: LiftedNetwork | None = None,
+                  classes: list[_Class] | None = None) -> Literal["joint", "decomposed"]:
     """``auto``: joint when Con_1a reduces to eigenvalues (one scalar class, normal G_a), has <= JOINT_MAX_STATES
     states and <= JOINT_MAX_CLASSES classes, or when given certificates are kept; else decomposed.
-    ``net``: ``lift(spec, M=M)`` when the caller has it."""
+    ``net``, ``classes``: ``lift(spec, M=M)`` and ``radius_classes(net)`` when the caller has them."""
     kept = keep and any(s.certificate is not None for s in spec.subsystems)
     if method == "decomposed":
         if kept:
@@ -540,8 +543,7 @@ def choose_method(spec: Spec, M: int, method: Method, keep: bool,
     if method == "joint" or kept:
         return "joint"
     net = lift(spec, M=M) if net is None else net
-    classes = _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
-                       [a.internal_grid.error("radius") for a in net.subsystems])
+    classes = radius_classes(net) if classes is None else classes
     if len(classes) == 1 and classes[0].aux.n == 1 and classes[0].aux.p == 1 and _is_normal(net.G_sparse):
         return "joint"
     if sum(a.n for a in net.subsystems) <= JOINT_MAX_STATES and len(classes) <= JOINT_MAX_CLASSES:
@@ -551,13 +553,16 @@ def choose_method(spec: Spec, M: int, method: Method, keep: bool,
 
 def certify_decomposed_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float = DEFAULT_TOL,
                          scheduler: str | None = None, progress: Callable[[str], None] | None = None,
-                         net: LiftedNetwork | None = None) -> CertifyResult:
-    """The decomposed search at a fixed M, verified by the independent :func:`cfabs.check.check` and bound."""
+                         net: LiftedNetwork | None = None, classes: list[_Class] | None = None) -> CertifyResult:
+    """The decomposed search at a fixed M, verified by the independent :func:`cfabs.check.check` and bound.
+    ``classes``: ``radius_classes(net)`` when the caller has it (both norm attempts use them)."""
     net = lift(spec, M=M) if net is None else net
     messages: list[str] = []
     solves = 0
     for cheap in (False, True):  # ARPACK's ‖G_a‖ first; the cheap upper bound when its result fails check
-        found = decomposed_search(net, horizon, eps, scheduler=scheduler, cheap_norm=cheap, progress=progress)
+        found = decomposed_search(net, horizon, eps, scheduler=scheduler, cheap_norm=cheap, progress=progress,
+                                  classes=classes)
+        classes = found.classes
         solves += found.solves
         certs = found.certificates
         if certs is None:

@@ -19,7 +19,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from .bound import theorem_bound
-from .certify_sdp import _Class, _classes
+from .certify_sdp import _Class, radius_classes
 from .decompose import PI_FACTORS, PI_SCORE, LocalData, LocalSolution, Point, batches, local_data, score_chunk, solve_chunk
 from .distributed import map_chunks
 from .lift import LiftedNetwork
@@ -102,7 +102,8 @@ def score_sample(datas: list[LocalData], size: int = SCORE_SAMPLE) -> list[int]:
 def estimate_total(datas: list[LocalData], scored: dict[int, np.ndarray], sample: list[int]) -> np.ndarray:
     """The network's objective at each point from the scored classes: the sample's sum scaled to the
     classes never scored, plus the classes scored because they failed (``scored`` minus ``sample``)."""
-    extra = [k for k in scored if k not in set(sample)]
+    sampled = set(sample)
+    extra = [k for k in scored if k not in sampled]
     rest = sum(d.count for d in datas) - sum(datas[k].count for k in extra)
     share = sum(datas[k].count for k in sample)
     total = np.sum([scored[k] for k in sample], axis=0) * (rest / share)
@@ -120,16 +121,16 @@ def _score(datas: list[LocalData], which: list[int], points: list[Point], schedu
 
 def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler: str | None = None,
                       cheap_norm: bool = False, progress: Callable[[str], None] | None = None,
-                      sample_size: int = SCORE_SAMPLE) -> Decomposed:
+                      sample_size: int = SCORE_SAMPLE, classes: list[_Class] | None = None) -> Decomposed:
     """Certificates from independent local SDPs tied by the norm condition (K_i = 0).
 
     Above ``sample_size`` classes the grid is scored by a sample of them (:func:`score_sample`); every
     class is then solved at the chosen point, and a class that fails there is scored itself and that
     point excluded, up to SOLVE_ROUNDS times (the certificates are verified by the caller either way).
+    ``classes``: ``radius_classes(net)`` when the caller has it.
     """
-    q = [a.state_grid.error("radius") for a in net.subsystems]
     b = [a.internal_grid.error("radius") for a in net.subsystems]
-    classes = _classes(net, q, b)
+    classes = radius_classes(net) if classes is None else classes
     datas = [local_data(c.aux.A, c.aux.B,
                         np.zeros((c.aux.m, c.aux.n)), c.aux.D, c.aux.nonlinear, c.q, c.beta, c.ee, len(c.members))
              for c in classes]
@@ -163,8 +164,7 @@ def decomposed_search(net: LiftedNetwork, horizon: int, eps: float, *, scheduler
             progress(f"decomposed: {len(failed)} classes infeasible at that point; scoring {len(new)} of them")
         scored.update(_score(datas, new, points, scheduler))
         solves += len(new) * len(points) * len(PI_SCORE)
-        for k in failed:
-            scored[k] = scored[k].copy()
+        for k in failed:  # each row is the class's own (a view of no other class's values)
             scored[k][j] = math.inf
     else:
         return Decomposed(classes, None, None, solves=solves, message=(

@@ -106,6 +106,12 @@ def _classes(net: LiftedNetwork, report_q: list[float], report_b: list[float], k
     return list(groups.values())
 
 
+def radius_classes(net: LiftedNetwork) -> list[_Class]:
+    """:func:`_classes` with the state and internal grids' radius errors (what auto and decomposed certify use)."""
+    return _classes(net, [a.state_grid.error("radius") for a in net.subsystems],
+                    [a.internal_grid.error("radius") for a in net.subsystems])
+
+
 def _is_normal(G: Any) -> bool:
     """GᵀG = GGᵀ to 1e-12 relative (dense or sparse G: no dense copy of a sparse one)."""
     if G.size == 0:
