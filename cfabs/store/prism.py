@@ -11,13 +11,16 @@ writes the PRISM files (whose header needs the transition count) at the end.
 
 from __future__ import annotations
 
+import json
 import math
 import os
+from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
+from typing import Any, Protocol
 
 import numpy as np
 
-from ..errors import InternalError
+from ..errors import InternalError, UsageError
 from .digest import hash_bytes
 
 #: lines formatted at a time inside one chunk (bounds the byte matrix: about 60 bytes a line)
@@ -351,5 +354,311 @@ class PrismWriter:
             f.write(f"{nx} sink\n")
 
 
-__all__ = ["BLOCK_LINES", "PrismWriter", "chunk_text", "spool_chunk", "format_probabilities", "int_width", "line_width",
-           "transition_lines"]
+# ----------------------------------------------------------------------------- readable states (.sta)
+
+
+def state_names(dim: int) -> list[str]:
+    """The ``.sta`` state variables of an ``dim``-dimensional cell grid: ``x`` (1-D) or ``x0, x1, ...``."""
+    return ["x"] if dim == 1 else [f"x{k}" for k in range(dim)]
+
+
+def states_text(points: np.ndarray) -> bytes:
+    """A PRISM ``.sta`` of the cells and the sink: ``(x0,x1,...)``, then ``s:(p0,p1,...)`` per cell and ``n:(outside)``.
+
+    ``p`` is cell ``s``'s representative point x̂ (its centre, ``BoxGrid.centres``) printed with ``repr``, which
+    reads back as the same float64; cells are numbered with the last dimension fastest; the sink ``n = n_x``
+    stands for every state outside the state set.
+    """
+    pts = np.asarray(points, dtype=float)
+    n = pts.shape[0]
+    head = f"({','.join(state_names(pts.shape[1]))})\n"
+    body = "".join(f"{s}:({','.join(map(repr, row))})\n" for s, row in enumerate(pts.tolist()))
+    return (head + body + f"{n}:(outside)\n").encode()
+
+
+# ----------------------------------------------------------------------------- the adversarial (max-min) export
+
+#: version of the ``.game.json`` legend
+GAME_VERSION = 1
+
+_Seg = bytes | tuple[np.ndarray, np.ndarray] | np.ndarray
+
+
+def _ints(v: np.ndarray) -> np.ndarray:
+    """Decimal digits of ``v`` (non-negative ints) as an (n, D) NUL-padded byte table."""
+    v = np.asarray(v, dtype=np.int64)
+    out = np.zeros((v.size, int_width(int(v.max(initial=0)))), dtype=np.uint8)
+    _digits(out, v)
+    return out
+
+
+def _compose(n: int, segs: list[_Seg]) -> np.ndarray:
+    """(n, W) bytes: per row the segments side by side: constant bytes, row ``idx[i]`` of ``table``, or row i of an array."""
+    widths = [len(s) if isinstance(s, bytes) else (s[0].shape[1] if isinstance(s, tuple) else s.shape[1]) for s in segs]
+    mat = np.empty((n, sum(widths)), dtype=np.uint8)
+    c = 0
+    for s, w in zip(segs, widths):
+        if isinstance(s, bytes):
+            mat[:, c:c + w] = np.frombuffer(s, dtype=np.uint8)
+        elif isinstance(s, tuple):
+            mat[:, c:c + w] = s[0][s[1]]
+        else:
+            mat[:, c:c + w] = s
+        c += w
+    return mat
+
+
+def _strip(mat: np.ndarray) -> bytes:
+    flat = mat.reshape(-1)
+    return flat[flat != 0].tobytes()
+
+
+def _with_blank(table: np.ndarray) -> np.ndarray:
+    """``table`` with one more row of NULs (index ``len(table)``: the segment is left out on that line)."""
+    return np.vstack([table, np.zeros((1, table.shape[1]), dtype=np.uint8)])
+
+
+class GameSource(Protocol):
+    """What :func:`write_game` reads: a subsystem MDP ``P[x, w, u, x']`` (sink last) with its grids (:class:`SubsystemMDP`)."""
+
+    @property
+    def shape(self) -> tuple[int, int, int, int]: ...
+
+    @property
+    def state_grid(self) -> Any: ...
+
+    @property
+    def internal_inputs(self) -> np.ndarray: ...
+
+    @property
+    def inputs(self) -> np.ndarray: ...
+
+    def blocks(self, max_bytes: int = ...) -> Iterator[tuple[int, int, np.ndarray]]: ...
+
+
+def game_state(nx: int, nw: int, nu: int, ix: Any, iw: Any, iu: Any) -> Any:
+    """State number of the choice state (x̂_ix, ŵ_iw, ν̂_iu) in the game export: ``n_x + 1 + (ix·n_w + iw)·n_u + iu``."""
+    return nx + 1 + (np.asarray(ix) * nw + np.asarray(iw)) * nu + np.asarray(iu)
+
+
+def _mask(m: Any, nx: int, what: str, name: str) -> np.ndarray | None:
+    if m is None:
+        return None
+    a = np.asarray(m)
+    if a.dtype != bool or a.shape != (nx,):
+        raise UsageError(f"{what} of subsystem {name!r}: expected {nx} booleans (one per cell), found an array of "
+                         f"{a.dtype} {a.shape}; give a boolean mask over the cells (e.g. cfabs.dp.safety.safe_cells)", what)
+    return a
+
+
+def _game_properties(name: str, stem: str, T: int, has_safe: bool, has_target: bool) -> tuple[str, list[dict[str, str]]]:
+    """The ``.game.props`` text and its legend entries."""
+    k = 2 * T
+    where = "the safe cells" if has_safe else "the state set"
+    props = [{"name": "exit", "formula": f'Pmin=? [ F<={k} "unsafe" ]',
+              "value": f"1 - result = max over ν̂ of min over ŵ of P(x̂_0, ..., x̂_{T} all in {where}): the safety value "
+                       f"of cfabs's max-min programme over T = {T} M-steps (cfabs.dp.streamed.safety_dp, value[0])"}]
+    if has_target:
+        props.append({"name": "reach_avoid", "formula": f'Pmax=? [ !"avoid" U<={k} "target" ]',
+                      "value": f"max over ν̂ of min over ŵ of P(reach a target cell within T = {T} M-steps, avoiding "
+                               "the avoid cells and the outside): cfabs.dp.streamed.reach_avoid_dp, value[0]"})
+    lines = [f"// cfabs: the max-min properties of {stem}.game.drn (subsystem {name!r}); legend in {stem}.game.json.",
+             "// Check them with the uncertainty resolved ROBUSTLY (nature against the optimiser): stormpy",
+             "//   model_checking(model, prop, uncertainty_resolution_mode=stormpy.UncertaintyResolutionMode.ROBUST),",
+             "// the storm binary --uncertainty-resolution robust. One M-step of the subsystem is 2 model steps,",
+             f"// so T = {T} M-steps is the step bound {k}. Robust Pmax = max over ν̂ of min over ŵ; robust Pmin = min",
+             "// over ν̂ of max over ŵ. (Storm has no bounded G: safety is 1 minus the bounded exit below.)"]
+    for p in props:
+        lines += [f"// {p['name']}: {p['value']}", f'"{p["name"]}": {p["formula"]};']
+    return "\n".join(lines) + "\n", props
+
+
+def write_game(mdp: GameSource, d: str | Path, stem: str, *, name: str | None = None, horizon: int,
+               init: Sequence[int] = (), safe: Any = None, target: Any = None, avoid: Any = None,
+               max_bytes: int = 2**24) -> list[str]:
+    """Write the adversarial export of one subsystem MDP into directory ``d``: ``stem.game.drn``, ``.game.props``,
+    ``.game.json`` and ``stem.sta``.
+
+    The max-min game (controller: ν̂, maximising; neighbours' ŵ: adversarial) as an interval MDP in Storm's DRN
+    format. States ``0 .. n_x − 1`` are the cells (controller states), ``n_x`` the sink (outside the state set,
+    absorbing), ``n_x + 1 + (ix·n_w + iw)·n_u + iu`` the choice state of (x̂, ŵ, ν̂) (:func:`game_state`). Cell x̂
+    has one action per ν̂ (action ``iu``), leading to the n_w choice states (x̂, ·, ν̂) with probability intervals
+    [0, 1] (exactly 1 when n_w = 1): nature picks any distribution over ŵ, and since the value is linear in it
+    the worst one is a single ŵ. A choice state has one action: ``T(· | x̂, ŵ, ν̂)`` as point intervals [p, p],
+    printed with 17 significant digits. Under robust resolution (nature against the optimiser) Storm's bounded
+    ``Pmax`` over 2T steps is therefore ``max_ν̂ min_ŵ`` of cfabs's Bellman operator applied T times (the
+    properties file says which quantity each property is).
+
+    Labels: ``init`` (``init`` cells), ``cell`` (every controller state), ``sink``, ``unsafe`` (the sink and the
+    cells outside ``safe``), ``avoid`` (the sink and the ``avoid`` cells) and, with ``target``, ``target``.
+
+    Parameters
+    ----------
+    mdp : GameSource
+        A subsystem MDP (:class:`cfabs.store.SubsystemMDP`, any stored format but implicit lattices).
+    d, stem : path, str
+        Directory and file stem.
+    name : str, optional
+        The subsystem's name (for comments; default ``stem``).
+    horizon : int
+        T in M-steps for the bounded properties (at least 1).
+    init : sequence of int
+        Cells labelled ``init``.
+    safe, target, avoid : ndarray of bool (n_x,), optional
+        Cells of the safety and reach-avoid objectives (default: safety of the whole state set, no reach-avoid).
+    max_bytes : int
+        Rows of ``P`` read at a time (``mdp.blocks``).
+
+    Returns
+    -------
+    list of str
+        The file names written.
+
+    Raises
+    ------
+    UsageError
+        A horizon below 1 or a mask that is not one boolean per cell.
+    """
+    d = Path(d)
+    name = stem if name is None else name
+    nx, nw, nu, nxp = (int(s) for s in mdp.shape)
+    T = int(horizon)
+    if T < 1:
+        raise UsageError(f"the horizon of the game properties must be at least 1, found {horizon}; give T in M-steps",
+                         "horizon")
+    safe_m, target_m, avoid_m = (_mask(m, nx, w, name) for m, w in ((safe, "safe"), (target, "target"), (avoid, "avoid")))
+    flags = np.zeros((nx, 4), dtype=bool)  # init, cell, unsafe, avoid (+ target)
+    init_idx = np.array(sorted({int(s) for s in init}), dtype=np.int64)
+    if init_idx.size and (init_idx.min() < 0 or init_idx.max() >= nx):
+        raise UsageError(f"init cells of subsystem {name!r}: expected indices in [0, {nx}), found {init_idx.tolist()}", "init")
+    flags[init_idx, 0] = True
+    flags[:, 1] = True
+    if safe_m is not None:
+        flags[:, 2] = ~safe_m
+    if avoid_m is not None:
+        flags[:, 3] = avoid_m
+    names = ["init", "cell", "unsafe", "avoid"]
+    if target_m is not None:
+        flags = np.hstack([flags, target_m[:, None]])
+        names.append("target")
+    combo = flags.astype(np.int64) @ (1 << np.arange(flags.shape[1]))
+    labtab = np.zeros((1 << flags.shape[1], 2 + sum(len(n) + 1 for n in names)), dtype=np.uint8)
+    for c in range(labtab.shape[0]):
+        text = "".join(f" {n}" for b, n in enumerate(names) if c >> b & 1).encode()
+        labtab[c, labtab.shape[1] - len(text):] = np.frombuffer(text, dtype=np.uint8)
+    n_choice = nx * nw * nu
+    branch = b" : [1, 1]\n" if nw == 1 else b" : [0, 1]\n"
+    path = d / f"{stem}.game.drn"
+    with open(path, "wb") as f:
+        f.write((f"// cfabs: the max-min game of subsystem {name!r} as an interval MDP (legend: {stem}.game.json,"
+                 f" properties: {stem}.game.props)\n@type: MDP\n@value_type: double-interval\n@parameters\n\n"
+                 f"@reward_models\n\n@nr_states\n{nx + 1 + n_choice}\n@nr_choices\n{nx * nu + 1 + n_choice}\n@model\n").encode())
+        # controller states: line k is (ix, iu, iw), iw fastest; a state header before (iu, iw) = (0, 0), an action before iw = 0
+        heads = _with_blank(_compose(nx, [b"state ", (_ints(np.arange(nx)), np.arange(nx)), (labtab, combo), b"\n"]))
+        acts = _with_blank(_compose(nu, [b"\taction ", (_ints(np.arange(nu)), np.arange(nu)), b"\n"]))
+        for a in range(0, n_choice, BLOCK_LINES):
+            k = np.arange(a, min(n_choice, a + BLOCK_LINES))
+            ix, iu, iw = k // (nu * nw), (k // nw) % nu, k % nw
+            f.write(_strip(_compose(k.size, [(heads, np.where((iu == 0) & (iw == 0), ix, nx)), (acts, np.where(iw == 0, iu, nu)),
+                                             b"\t\t", _ints(game_state(nx, nw, nu, ix, iw, iu)), branch])))
+        f.write(f"state {nx} sink unsafe avoid\n\taction 0\n\t\t{nx} : [1, 1]\n".encode())
+        cols = _ints(np.arange(nxp))
+        for xs, _xe, P in mdp.blocks(max_bytes=max_bytes):
+            flat = np.asarray(P, dtype=np.float64).reshape(-1, nxp)
+            rows, dst = np.nonzero(flat > 0)
+            vals = flat[rows, dst]
+            ids = _ints(game_state(nx, nw, nu, xs, 0, 0) + np.arange(flat.shape[0]))
+            hs = _with_blank(_compose(flat.shape[0], [b"state ", ids, b"\n\taction 0\n"]))
+            first = np.ones(rows.size, dtype=bool)
+            first[1:] = rows[1:] != rows[:-1]
+            for a in range(0, rows.size, BLOCK_LINES):
+                b = min(rows.size, a + BLOCK_LINES)
+                pt = np.empty((b - a, _PROB_WIDTH), dtype=np.uint8)
+                format_probabilities(pt, vals[a:b])
+                f.write(_strip(_compose(b - a, [(hs, np.where(first[a:b], rows[a:b], flat.shape[0])), b"\t\t",
+                                                (cols, dst[a:b]), b" : [", pt, b", ", pt, b"]\n"])))
+    (d / f"{stem}.sta").write_bytes(states_text(mdp.state_grid.centres()))
+    props_text, props = _game_properties(name, stem, T, safe_m is not None, target_m is not None)
+    (d / f"{stem}.game.props").write_text(props_text)
+    g = mdp.state_grid
+    legend = {
+        "cfabs_game": GAME_VERSION, "subsystem": name, "model": f"{stem}.game.drn", "properties": f"{stem}.game.props",
+        "states_file": f"{stem}.sta",
+        "encoding": "interval MDP (Storm DRN, double-interval): cell --action iu (ν̂)--> choice states (x̂, ŵ, ν̂) over all ŵ "
+                    "with intervals [0, 1] (nature picks ŵ) --> x' ~ T(· | x̂, ŵ, ν̂); resolve the uncertainty robustly",
+        "shape": [nx, nw, nu, nxp], "horizon": T, "steps_per_M_step": 2,
+        "states": {"cells": [0, nx - 1], "sink": nx, "choice_first": nx + 1,
+                   "choice_state": "n_x + 1 + (ix * n_w + iw) * n_u + iu", "cell_index": "last state dimension fastest"},
+        "actions": {"cell": "action iu: the external input ν̂ = inputs[iu]", "choice": "action 0: T(· | x̂, ŵ, ν̂)"},
+        "state_grid": {"lo": g.lo.tolist(), "widths": g.widths.tolist(), "counts": g.counts.tolist(),
+                       "point": "x̂ = lo + (index + 0.5) * widths, per dimension"},
+        "inputs": np.asarray(mdp.inputs, dtype=float).tolist(),
+        "internal_inputs": np.asarray(mdp.internal_inputs, dtype=float).tolist(),
+        "labels": {"init": init_idx.tolist(), "cell": "every controller state", "sink": [nx],
+                   "unsafe": "the sink" + (" and the cells outside the safe set" if safe_m is not None else ""),
+                   "avoid": "the sink" + (" and the avoid cells" if avoid_m is not None else ""),
+                   **({"target": "the target cells"} if target_m is not None else {})},
+        "uncertainty_resolution": "robust", "properties_legend": props,
+    }
+    (d / f"{stem}.game.json").write_text(json.dumps(legend, indent=1, ensure_ascii=False) + "\n")
+    return [f"{stem}.game.drn", f"{stem}.game.props", f"{stem}.game.json", f"{stem}.sta"]
+
+
+def export_game(abstraction: Any, out: str | Path, *, horizon: int, init: Mapping[str, Sequence[int]] | None = None,
+                safe: Mapping[str, Any] | None = None, target: Mapping[str, Any] | None = None,
+                avoid: Mapping[str, Any] | None = None, force: bool = False, verify: bool = True) -> dict[str, list[str]]:
+    """Write the adversarial export (:func:`write_game`) of every subsystem of an abstraction into directory ``out``.
+
+    Files ``NNN-name.game.drn``, ``.game.props``, ``.game.json`` and ``NNN-name.sta`` per subsystem, ``NNN`` its
+    position in the manifest; subsystems that share one stored MDP get one export each (their labels may differ).
+    The directory is written atomically (:func:`cfabs.store.atomic.write_dir_atomic`).
+
+    Parameters
+    ----------
+    abstraction : Abstraction or path
+        A loaded abstraction, or the directory of ``cfabs abstract`` (loaded with ``verify``).
+    out : path
+    horizon : int
+        T in M-steps for the bounded properties.
+    init : mapping subsystem name -> cells, optional
+        Cells labelled ``init`` (default: the manifest's ``init_states`` where recorded, else none).
+    safe, target, avoid : mapping subsystem name -> ndarray of bool (n_x,), optional
+        Objective cells per subsystem (:func:`write_game`).
+    force : bool
+        Replace an existing ``out``.
+
+    Returns
+    -------
+    dict
+        Subsystem name -> file names written.
+
+    Raises
+    ------
+    UsageError, DataError, OutputExistsError
+        Bad masks or horizon; an implicit lattice MDP (no rows to export: rebuild with a larger ``--max-entries``
+        or another format); ``out`` exists without ``force``.
+    """
+    from .atomic import write_dir_atomic
+    from .read import load_abstraction
+
+    ab = abstraction if not isinstance(abstraction, (str, Path)) else load_abstraction(abstraction, verify=verify)
+    subs = {s["name"]: s for s in ab.manifest["subsystems"]}
+    for what, m in (("init", init), ("safe", safe), ("target", target), ("avoid", avoid)):
+        unknown = sorted(set(m or {}) - set(subs))
+        if unknown:
+            raise UsageError(f"{what}: expected subsystem names among {sorted(subs)}, found {unknown}", what)
+
+    def fill(tmp: Path) -> dict[str, list[str]]:
+        files: dict[str, list[str]] = {}
+        for k, (nm, mdp) in enumerate(ab.items()):
+            cells = (init or {}).get(nm, subs[nm].get("init_states") or [])
+            files[nm] = write_game(mdp, tmp, f"{k:03d}-{nm}", name=nm, horizon=horizon, init=cells,
+                                   safe=(safe or {}).get(nm), target=(target or {}).get(nm), avoid=(avoid or {}).get(nm))
+        return files
+
+    return write_dir_atomic(out, fill, force=force)
+
+
+__all__ = ["BLOCK_LINES", "GAME_VERSION", "GameSource", "PrismWriter", "chunk_text", "export_game", "format_probabilities",
+           "game_state", "int_width", "line_width", "spool_chunk", "state_names", "states_text", "transition_lines",
+           "write_game"]
