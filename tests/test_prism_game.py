@@ -149,3 +149,40 @@ def test_bad_masks_and_horizon_are_refused(store, tmp_path):
     with pytest.raises(UsageError, match="at least 1"):
         export_game(store, tmp_path / "c", horizon=0)
     assert not (tmp_path / "a").exists() and not (tmp_path / "c").exists()
+
+
+def test_cli_prism_writes_the_game_beside_the_store(tmp_path):
+    """`cfabs abstract --format prism` writes OUT/game/ (T = the spec's horizon); the store itself still loads."""
+    from typer.testing import CliRunner
+
+    from cfabs.cli import app
+
+    spec = tmp_path / "spec.yaml"
+    spec.write_text(STORE_M2)
+    r = CliRunner().invoke(app, ["abstract", str(spec), "--out", str(tmp_path / "m"), "--format", "prism", "-j", "1"])
+    assert r.exit_code == 0, r.output
+    assert "game" in r.output and "jointly" in " ".join(r.output.split())
+    ab = load_abstraction(tmp_path / "m")
+    assert ab.verified
+    name, mdp = next(iter(ab.items()))
+    nx = mdp.shape[0]
+    props = (tmp_path / "m" / "game" / f"000-{name}.game.props").read_text()
+    assert f'F<={2 * parse_spec(STORE_M2).horizon} "unsafe"' in props
+    storm = 1.0 - _storm(tmp_path / "m" / "game" / f"000-{name}.game.drn", props, nx)
+    _, value = safety_dp(mdp, np.ones(nx, dtype=bool), parse_spec(STORE_M2).horizon)
+    np.testing.assert_allclose(storm, value[0], rtol=0, atol=ATOL)
+    init = json.loads((tmp_path / "m" / "manifest.json").read_text())["subsystems"][0]["init_states"]
+    model = stormpy.build_model_from_drn[stormpy.Interval](str(tmp_path / "m" / "game" / f"000-{name}.game.drn"))
+    assert sorted(model.labeling.get_states("init")) == init
+
+
+def test_prism_writer_sta_with_a_grid(tmp_path):
+    """PrismWriter(grid=...) lists representative points and names the sink (the store's .sta, once write.py passes it)."""
+    from cfabs.network.grid import BoxGrid
+    from cfabs.store.prism import PrismWriter
+
+    grid = BoxGrid(lo=np.array([-1.0, 0.0]), widths=np.array([0.5, 0.25]), counts=np.array([4, 2]))
+    w = PrismWriter(tmp_path, "s", (8, 1, 1, 9), [0], (4, 2), grid=grid)
+    w.close()
+    sta = (tmp_path / "s.sta").read_text().splitlines()
+    assert sta[0] == "(x0,x1)" and sta[1] == "0:(-0.75,0.125)" and sta[2] == "1:(-0.75,0.375)" and sta[-1] == "8:(outside)"

@@ -51,6 +51,9 @@ def run(
 ) -> Outcome | None:
     """Build the finite MDPs of every auxiliary subsystem (Algorithm 1) into one directory.
 
+    --format prism also writes OUT/game/: per subsystem the max-min game (the controller's ν̂ against the
+    neighbours' ŵ) as a Storm interval MDP with its properties (docs/store.md).
+
     Exit 0 on success, 1 when the run is refused (memory, size) or fails (a full
     disk), 2 for an invalid spec or an --out that exists (without --force) or cannot
     be written, 130 when interrupted.
@@ -98,8 +101,10 @@ def run(
     finally:
         progress.stop()
     m = result.manifest
+    game_dir = _export_game(out, loaded) if format == "prism" else None
     if json_out:
-        print_json({**result.plan.to_dict(), "out": str(out), "manifest": m})
+        print_json({**result.plan.to_dict(), "out": str(out), "manifest": m,
+                    **({"game": str(game_dir)} if game_dir is not None else {})})
         return None
     implicit = {s["group"] for s in m["subsystems"] if s.get("implicit")}
     built = sum(g.est.entries for g in result.plan.groups if g.key not in implicit)
@@ -112,7 +117,19 @@ def run(
     trunc = max((s["truncation"] for s in m["subsystems"]), default=0.0)
     if trunc > 0:
         console.print(f"  [yellow]note:[/yellow] the cutoff moved at most {trunc:.3g} probability per row into the sink")
+    if game_dir is not None:
+        console.print(f"  wrote {game_dir}/: the max-min game per subsystem (Storm interval MDP, .game.drn) with its "
+                      f"properties (.game.props, T = {loaded.horizon}); the .tra/.storm.tra above number actions (ŵ, ν̂) "
+                      "jointly, so a plain Pmax there lets the controller choose ŵ")
     return None
+
+
+def _export_game(out: Path, loaded: Spec) -> Path:
+    """The adversarial export of a just-written prism directory into ``out/game`` (:func:`cfabs.store.prism.export_game`)."""
+    from ..store.prism import export_game
+
+    export_game(out, out / "game", horizon=loaded.horizon)
+    return out / "game"
 
 
 def _dry_run(loaded: Spec, spec: Path, out: Path, format: str, workers: int | None, mem: int | None,

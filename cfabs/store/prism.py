@@ -269,11 +269,15 @@ def _copy_range(src: str | Path, offset: int, n: int, fd: int) -> None:
 class PrismWriter:
     """Appends chunk texts in order to ``<stem>.storm.tra``; :meth:`close` writes ``.tra``, ``.sta``, ``.lab``.
 
-    ``segments`` maps each transition file to the digest segments of its chunks (store.digest).
+    ``segments`` maps each transition file to the digest segments of its chunks (store.digest). With ``grid``
+    (the subsystem's :class:`~cfabs.network.grid.BoxGrid`) the ``.sta`` lists every cell's representative point
+    and names the sink ``outside`` (:func:`states_text`); without it, the cell index tuples and ``(-1)``.
     """
 
-    def __init__(self, d: Path, stem: str, shape: tuple[int, int, int, int], init: list[int], counts: tuple[int, ...]):
+    def __init__(self, d: Path, stem: str, shape: tuple[int, int, int, int], init: list[int], counts: tuple[int, ...],
+                 grid: Any = None):
         self.d, self.stem, self.shape, self.init, self.counts = d, stem, shape, init, counts
+        self.grid = grid
         self.nnz = 0
         self.truncation = 0.0
         self.fd = os.open(d / f"{stem}.storm.tra", os.O_WRONLY | os.O_CREAT | os.O_TRUNC, 0o644)
@@ -318,6 +322,9 @@ class PrismWriter:
         self._write_labels()
 
     def _write_states(self) -> None:
+        if self.grid is not None:
+            (self.d / f"{self.stem}.sta").write_bytes(states_text(self.grid.centres()))
+            return
         nx, counts = self.shape[0], self.counts
         names = ",".join(f"x{k}" for k in range(len(counts))) if len(counts) > 1 else "x"
         idx = np.array(np.unravel_index(np.arange(nx), counts)).T
