@@ -36,7 +36,20 @@ from .streamed import (
     stream_reducer,
 )
 
-OBJECTIVES = ("safety", "min-exit", "reach-avoid")
+OBJECTIVES = ("safety", "min-exit", "reach-avoid", "terminal-reach-avoid")
+
+#: the objectives with a target (``--reach``) and avoid sets: "reach by k ≤ T" and "in the target at k = T"
+REACH_KINDS = ("reach-avoid", "terminal-reach-avoid")
+
+#: per objective: (plain name, what V_0 is), for every table header and the ``--json`` output (issue 25 item 4)
+OBJECTIVE_NAMES = {
+    "safety": ("safety", "worst-case P(stay in the safe cells at j = 0..T)"),
+    "min-exit": ("min-exit", "1 − min-max P(reach the sink or leave the kept cells within T)"),
+    "reach-avoid": ("reach-avoid by T", "worst-case P(reach the target at some j ≤ T, avoiding the avoid set and "
+                                        "the sink before)"),
+    "terminal-reach-avoid": ("terminal reach-avoid", "worst-case P(in the target at j = T, outside the avoid set "
+                                                     "and the sink at j < T)"),
+}
 
 
 def reducer(mdp: MDP, w_mask: np.ndarray | None = None, *, max_bytes: int = DEFAULT_BLOCK_BYTES,
@@ -85,8 +98,10 @@ class Objective:
     """What ``synthesize`` optimises per subsystem (boxes already parsed per subsystem name).
 
     ``kind``: "safety" (max-min P(stay in the safe cells)), "min-exit" (min-max P(reach the sink or leave the
-    keep cells), stored as 1 − that), "reach-avoid" (max-min P(reach the target before the avoid cells and the
-    sink)). ``infinite``: reach-avoid by interval iteration to ``tolerance``.
+    keep cells), stored as 1 − that), "reach-avoid" (max-min P(reach the target by T before the avoid cells and
+    the sink)), "terminal-reach-avoid" (max-min P(in the target at T, outside the avoid cells and the sink
+    before): the exact-time reach-avoid of SReachTools and ArchCompStochasticModels.jl, ``docs/derivations.md``
+    §17). ``infinite``: reach-avoid by interval iteration to ``tolerance``.
     """
 
     kind: str = "safety"
@@ -95,8 +110,19 @@ class Objective:
     infinite: bool = False
     tolerance: float = 1e-6
 
+    @property
+    def name(self) -> str:
+        """The plain name of the objective solved (``OBJECTIVE_NAMES``), e.g. "reach-avoid by T"."""
+        return OBJECTIVE_NAMES.get(self.kind, (self.kind, ""))[0]
+
+    @property
+    def meaning(self) -> str:
+        """What the value V_0 of this objective is, in one phrase."""
+        return OBJECTIVE_NAMES.get(self.kind, ("", self.kind))[1]
+
     def to_dict(self) -> dict[str, Any]:
-        return {"kind": self.kind, "horizon": "inf" if self.infinite else "finite",
+        return {"kind": self.kind, "name": self.name, "value": self.meaning,
+                "horizon": "inf" if self.infinite else "finite",
                 "tolerance": self.tolerance if self.infinite else None,
                 "reach": None if self.reach is None else {k: _json_box(v) for k, v in self.reach.items()},
                 "avoid": [{k: _json_box(v) for k, v in d.items()} for d in self.avoid]}
@@ -117,7 +143,7 @@ def reach_avoid_cells(a: AuxSubsystem, obj: Objective, eps: float,
     """(target, avoid) cells: reach boxes shrunk by ε; avoid boxes enlarged by ε, and cells outside the shrunk safe box."""
     grid = a.state_grid
     if obj.reach is None:
-        raise UsageError("reach-avoid needs a target: pass --reach BOX", "reach")
+        raise UsageError(f"{obj.kind} needs a target: pass --reach BOX", "reach")
     target = box_cells(grid, [obj.reach[a.name]], -eps)
     avoid = box_cells(grid, [d[a.name] for d in obj.avoid], eps)
     if safe_box is not None:
@@ -151,8 +177,15 @@ def solve(mdp: MDP, obj: Objective, keep: np.ndarray, target: np.ndarray | None,
     if obj.kind == "min-exit":
         pol, E = min_exit_dp(red, nx, T, keep, progress)
         return Solved(pol, 1.0 - E, backend)
-    if obj.kind != "reach-avoid" or target is None or avoid is None:
+    if obj.kind not in REACH_KINDS or target is None or avoid is None:
         raise UsageError(f"objective must be one of {', '.join(OBJECTIVES)}, found {obj.kind!r}", "objective")
+    if obj.kind == "terminal-reach-avoid":
+        if T < 1:
+            raise UsageError(f"terminal reach-avoid asks for the target at one time T: expected a finite horizon "
+                             f"T ≥ 1, found {'inf' if obj.infinite else T}; give --horizon T", "horizon")
+        # avoid cells are decided (value 0 before T): the min-exit choice there, as for reach-avoid (_stay)
+        pol, val, pe = reach_avoid_stay_dp(red, target, avoid, T, progress, terminal=True)
+        return Solved(np.where(np.asarray(avoid, dtype=bool)[None, :], pe, pol).astype(np.int32), val, backend)
     if T > 0:  # the min-exit choice on decided states (_stay) in lockstep: one pass over the rows per step
         pol, val, pe = reach_avoid_stay_dp(red, target, avoid, T, progress)
         return Solved(np.where((target | avoid)[None, :], pe, pol).astype(np.int32), val, backend)

@@ -330,6 +330,16 @@ def _reach_update(X: np.ndarray, target: np.ndarray, avoid: np.ndarray) -> tuple
     return np.where(target, 1.0, np.where(avoid, 0.0, new)), best
 
 
+def _terminal_update(X: np.ndarray, avoid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The terminal reach-avoid value (t < T) and maximiser from the min-over-ŵ Q-values ``X``: 0 on avoid.
+
+    Unlike :func:`_reach_update` a target cell is not absorbing before T: the event asks for the target at T only.
+    """
+    best = pick(X, "max")
+    new = np.clip(X[np.arange(avoid.size), best], 0.0, 1.0)
+    return np.where(avoid, 0.0, new), best
+
+
 def _reach_sets(target: np.ndarray, avoid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(R, avoid set outside R) as boolean masks."""
     R = np.asarray(target, dtype=bool)
@@ -355,6 +365,22 @@ def reach_avoid_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, horizo
         value[t], policy[t] = reach_avoid_step(reduce, value[t + 1], R, Av)
         if progress is not None:
             progress(k + 1)
+    return policy, value
+
+
+def terminal_reach_avoid_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, horizon: int,
+                            progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Max-min P(x̂(T) in ``target`` and x̂(k) outside ``avoid`` and the sink for k < T) (issue 25).
+
+    The exact-time reach-avoid of SReachTools' ``Tube('reach-avoid', ...)`` and ArchCompStochasticModels.jl's
+    ``ExactTimeReachAvoidSpecification`` (``docs/derivations.md`` §17, terminal time):
+    ``W_T = 1_R``, ``W_t = 0`` on the avoid set and the sink, else ``max_ν̂ min_ŵ Σ_x' P W_{t+1}(x')`` (t < T).
+    The target is not absorbing (a run that reaches R before T must still be in R at T) and the avoid set does not
+    count at T. Returns (policy (T, n_x), value (T + 1, n_x)); ``value[t]`` ≤ the reach-by-T value of
+    :func:`reach_avoid_dp` from step t (by induction: equal at T, 1 ≥ W_t on R, both 0 on the avoid set outside
+    R, and the Bellman operator is monotone elsewhere).
+    """
+    policy, value, _ = reach_avoid_stay_dp(reduce, target, avoid, horizon, progress, terminal=True)
     return policy, value
 
 
@@ -394,8 +420,10 @@ def reach_avoid_inf(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, tol: 
 
 
 def reach_avoid_stay_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, horizon: int,
-                        progress: Callable[[int], None] | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """:func:`reach_avoid_dp` and :func:`min_exit_dp` (no keep set) in lockstep: one pass over the rows per step.
+                        progress: Callable[[int], None] | None = None, *,
+                        terminal: bool = False) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`reach_avoid_dp` (``terminal``: :func:`terminal_reach_avoid_dp`) and :func:`min_exit_dp` (no keep
+    set) in lockstep: one pass over the rows per step.
 
     Returns (reach-avoid policy (T, n_x), its value (T + 1, n_x), min-exit policy (T, n_x)); the same
     recursions as the two programmes run one after the other.
@@ -404,6 +432,8 @@ def reach_avoid_stay_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, h
     if T < 1:
         raise UsageError(f"the horizon must be at least 1, found {T}", "horizon")
     R, Av = _reach_sets(target, avoid)
+    if terminal:  # before T only the avoid set decides (value 0), the target included
+        Av = np.asarray(avoid, dtype=bool)
     nx = R.size
     value = np.empty((T + 1, nx))
     policy = np.empty((T, nx), dtype=np.int32)
@@ -416,7 +446,7 @@ def reach_avoid_stay_dp(reduce: Reduce, target: np.ndarray, avoid: np.ndarray, h
     for k, t in enumerate(range(T - 1, -1, -1)):
         V[:nx, 0], V[:nx, 1] = value[t + 1], e
         Xr, Xe = reduce_many(reduce, V, ("min", "max"))
-        value[t], policy[t] = _reach_update(Xr, R, Av)
+        value[t], policy[t] = _terminal_update(Xr, Av) if terminal else _reach_update(Xr, R, Av)
         exit_policy[t] = pick(Xe, "min")
         e = np.clip(Xe[rows, exit_policy[t]], 0.0, 1.0)
         if progress is not None:
