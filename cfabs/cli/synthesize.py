@@ -1,13 +1,15 @@
-"""``cfabs synthesize SPEC --mdps DIR --safe BOX [--horizon T] [--epsilon E] --out DIR [--plot DIR] [--json]``."""
+"""``cfabs synthesize SPEC --mdps DIR --safe BOX [--horizon T] [--epsilon E] --out DIR [--plot DIR] [--json]
+[--objective safety|min-exit|reach-avoid|terminal-reach-avoid] [--viability ALPHA [--viability-out FILE]]``."""
 
 from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import TYPE_CHECKING, Annotated
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from ..dp.objectives import REACH_KINDS
 from ..dp.streamed import DEFAULT_CACHE_BYTES
 from ..spec import load_spec
 from ..store.atomic import check_writable
@@ -16,7 +18,10 @@ from .parse import parse_size
 from .render import StderrProgress, fit_table, fmt_box, fmt_num, print_json, stdout_console
 
 if TYPE_CHECKING:
-    from ..control.results import SynthesisResult
+    from ..control.results import SynthesisResult, ViabilitySet
+
+#: V₀ this close to 1 is printed as "1 − δ" with the reason for δ (issue 25 item 3)
+NEAR_ONE = 1e-5
 
 
 def run(
@@ -47,7 +52,9 @@ def run(
                                                    "memory (default 512M; larger ones are streamed from disk).")] = None,
     json_out: Annotated[bool, typer.Option("--json", help="Print the result (the manifest) as JSON.")] = False,
     objective: Annotated[str, typer.Option("--objective", help="safety (default), min-exit (min P(sink or leave "
-                                           "--safe)) or reach-avoid (implied by --reach).")] = "safety",
+                                           "--safe)), reach-avoid (reach --reach at some k ≤ T; implied by --reach) "
+                                           "or terminal-reach-avoid (in --reach at k = T, outside --avoid and inside "
+                                           "--safe at k < T; finite T).")] = "safety",
     reach: Annotated[str | None, typer.Option("--reach", help="Target box (reach-avoid), as --safe.")] = None,
     avoid: Annotated[list[str] | None, typer.Option("--avoid", help="Box to avoid (repeatable), as --safe.")] = None,
     tolerance: Annotated[float, typer.Option("--tolerance", min=0.0, help="--horizon inf: stop when upper − lower "
@@ -57,18 +64,28 @@ def run(
     scheduler: Annotated[str | None, typer.Option("--scheduler", help="dask.distributed scheduler address for the "
                                                   "per-class DPs; its workers must read --mdps (default: "
                                                   "$CFABS_SCHEDULER, else this process).", show_default=False)] = None,
+    viability: Annotated[float | None, typer.Option("--viability", metavar="ALPHA", min=0.0, max=1.0,
+                                                    help="Write the stochastic viability set: per subsystem the "
+                                                         "cells with V₀ ≥ ALPHA, and the network's product set at "
+                                                         "the split level α_i (with --plot: one figure per policy).",
+                                                    show_default=False)] = None,
+    viability_out: Annotated[Path, typer.Option("--viability-out", metavar="FILE",
+                                                help="JSON file of --viability (written atomically; --force "
+                                                     "replaces it).")] = Path("viability.json"),
 ) -> Outcome | None:
-    """Safety controllers per subsystem by max-min dynamic programming on its MDP (docs/method.md, convention 9).
+    """Controllers per subsystem by max-min dynamic programming on its MDP (docs/method.md, convention 9).
 
     Maximises over external inputs and minimises over internal inputs (an
-    adversary); the sink and cells outside the safe box (shrunk by ε) are unsafe.
-    Reports each subsystem's worst-case safety probability from the initial
+    adversary) the objective: safety, min-exit, reach-avoid by T or terminal
+    reach-avoid; the sink and cells outside the safe box (shrunk by ε) are unsafe.
+    Reports each subsystem's worst-case value of the objective from the initial
     state, the network's lower bound and the guarantee for the concrete network.
     Exit 0 on success, 1 when the run fails (or --require-guarantee finds none),
     2 on invalid usage (bad --safe, MDPs of another spec), 130 when interrupted.
     """
     from ..control.synthesize import ADVERSARIES, synthesize
     from ..report.plot import plot_policies
+    from ..report.viability_plot import plot_viability
 
     if not safe and objective == "safety" and reach is None:
         raise typer.BadParameter("give the safe set, e.g. --safe \"[-2,1.5]\"", param_hint="--safe")
@@ -85,6 +102,13 @@ def run(
         raise typer.BadParameter(f"{mdps} is not a directory; build the MDPs with `cfabs abstract {spec} --out {mdps}`",
                                  param_hint="--mdps")
     check_writable(out, force=force)  # an existing --out without --force: exit 2, as in certify and abstract
+    if viability is not None:
+        if viability_out.is_dir():
+            raise typer.BadParameter(f"{viability_out} is a directory; give a file, e.g. viability.json",
+                                     param_hint="--viability-out")
+        if viability_out.exists() and not force:
+            raise typer.BadParameter(f"{viability_out} exists; pass --force to replace it, or choose another path",
+                                     param_hint="--viability-out")
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
     s = load_spec(spec)
     t0 = time.perf_counter()
@@ -95,41 +119,88 @@ def run(
                             progress=lambda done, total: bar.update(done, total), objective=objective,
                             reach=reach, avoid=avoid or (), tolerance=tolerance, verify=not no_verify,
                             scheduler=scheduler)
+    vs = result.viability(viability) if viability is not None else None
     result.write(out, force=force)
+    if vs is not None:
+        vs.write(viability_out)
     plots = plot_policies(result, plot) if plot is not None else []
+    if vs is not None and plot is not None:
+        plots += plot_viability(result, vs, plot)
     seconds = time.perf_counter() - t0
     if json_out:
         d = result.to_dict()
         d.update(out=str(out), plots=[str(p) for p in plots], wall_seconds=seconds, verified=not no_verify)
+        if vs is not None:
+            d["viability"] = {**vs.summary(), "file": str(viability_out)}
         print_json(d)
     else:
-        render(result, out, plots, seconds)
+        render(result, out, plots, seconds, vs, viability_out)
     g = result.guarantee
     # exit 1 (README's exit-code table): a computed guarantee that is vacuous, or none where one was required
     return Outcome.of(not ((g is not None and g.vacuous) or (require_guarantee and g is None)))
 
 
-def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> None:
+def near_one(v: float) -> str:
+    """``fmt_num(v, 6)``, or "1 − δ" when 0 < 1 − v < :data:`NEAR_ONE` (6 digits would hide δ or show 0.999999)."""
+    d = 1.0 - v
+    return f"1 − {fmt_num(d, 3)}" if 0.0 < d < NEAR_ONE else fmt_num(v, 6)
+
+
+def lowering_notes(r: SynthesisResult) -> list[str]:
+    """Why a V₀ printed as "1 − δ" is not 1: δ = (1 − the programme's value) + the row-error correction."""
+    notes = []
+    for g in r.groups:
+        m = min(g.members, key=lambda n: r.subsystems[n].initial_value)
+        s = r.subsystems[m]
+        d = 1.0 - s.initial_value
+        if not (0.0 < d < NEAR_ONE) or s.initial_cell < 0:
+            continue
+        raw = float(g.value[0, s.initial_cell])
+        corr = raw - s.initial_value
+        label = m if len(g.members) == 1 else f"{m} (and its class)"
+        steps = f"T = {r.horizon}" + (" interval-iteration steps" if r.infinite is not None else "")
+        parts = []
+        if corr > 0:
+            parts.append(f"{fmt_num(corr, 3)} is the MDPs' row-error correction T·(n_x+1)·e ({steps}, n_x+1 = "
+                         f"{g.shape[3]}), subtracted from every value")
+        if raw >= 1.0:
+            in_target = r.objective.kind in REACH_KINDS and float(g.value[-1, s.initial_cell]) == 1.0  # V_T = 1_R
+            parts.append("the programme's value there is exactly 1" + (
+                " (the initial cell is in the target)" if in_target and r.objective.kind == "reach-avoid" else ""))
+        else:
+            extra = ""
+            if r.infinite is not None:
+                up = r.infinite.get("upper", {}).get(m)
+                extra = (f"; a lower iterate, the upper one is {fmt_num(up, 9)} (stopping tolerance "
+                         f"{fmt_num(r.objective.tolerance)})" if up is not None else "")
+            parts.append(f"{fmt_num(1.0 - raw, 3)} is 1 − the programme's value{extra}")
+        notes.append(f"V₀ of {label} = 1 − {fmt_num(d, 3)}: " + "; ".join(parts))
+    return notes
+
+
+def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float, vs: ViabilitySet | None = None,
+           viability_out: Path | None = None) -> None:
     console = stdout_console()
-    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.objective.kind} synthesis, T = {r.horizon} M-steps (M = {r.lifted.M}), "
-                  f"ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
+    console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.objective.name} synthesis, T = {r.horizon} "
+                  f"M-steps (M = {r.lifted.M}), ε = {fmt_num(r.epsilon)}, adversary = {r.adversary}")
     columns = [("subsystems", "left", 0), ("n_x·n_w·n_u", "right", 1), ("safe", "left", 0), ("shrunk", "left", 3),
                ("safe cells", "right", 0), ("adv. ŵ", "right", 2), ("V₀", "right", 0)]
     rows = []
     for g in r.groups:
         vals = [r.subsystems[n].initial_value for n in g.members]
         label = g.members[0] if len(g.members) == 1 else f"{g.members[0]}…{g.members[-1]} ×{len(g.members)}"
-        v = fmt_num(min(vals), 6) if len(set(vals)) == 1 else f"{fmt_num(min(vals), 6)}…{fmt_num(max(vals), 6)}"
+        v = near_one(min(vals)) if len(set(vals)) == 1 else f"{near_one(min(vals))}…{near_one(max(vals))}"
         nx, nw, nu, _ = g.shape
         nadv = int(g.internal_mask.sum()) if g.internal_mask is not None else nw
         rows.append([label, f"{nx}·{nw}·{nu}", fmt_box(g.safe), fmt_box(g.safe_abstract),
                      f"{int(g.safe_mask.sum())}/{nx}", f"{nadv}/{nw}", v])
-    fit_table(console, "", columns, rows,
+    fit_table(console, f"objective: {r.objective.name}", columns, rows,
               legend={"shrunk": "safe box shrunk by ε or by the subsystem's error envelope (see the note)", "adv. ŵ": "internal-input points the adversary uses",
-                      "V₀": "worst-case safety probability V_0(x̂(0)) from the initial state"})
+                      "V₀": f"{r.objective.name}: {r.objective.meaning}, V_0(x̂(0)) from the initial state"})
     other = "" if r.network_rule == "union bound" else f"; union bound {fmt_num(r.union_value, 6)}"
-    event = "reaches its target avoiding" if r.objective.kind == "reach-avoid" else "safe"
-    console.print(f"  network lower bound P(every abstract subsystem {event}) ≥ {fmt_num(r.network_value, 6)} "
+    event = {"reach-avoid": "reaches its target avoiding",
+             "terminal-reach-avoid": f"is in its target at T = {r.horizon}, avoiding before"}.get(r.objective.kind, "safe")
+    console.print(f"  network lower bound P(every abstract subsystem {event}) ≥ {near_one(r.network_value)} "
                   f"({r.network_rule}{other})")
     if r.infinite is not None:
         console.print(f"  horizon inf: {r.infinite['iterations']} iterations, upper − lower ≤ {fmt_num(r.objective.tolerance)} "
@@ -137,11 +208,27 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float) -> 
     gr = r.guarantee
     if gr is not None:
         style = "red" if gr.vacuous else "green"
-        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid"}[gr.objective]
+        what = {"safety": "safe", "closeness": "within ε, no sink", "reach-avoid": "reach-avoid",
+                "terminal-reach-avoid": "terminal reach-avoid"}[gr.objective]
         console.print(f"  [{style}]concrete network: P({what} at every jM, j ≤ {r.horizon}) ≥ {fmt_num(gr.lower, 6)}[/{style}]")
         for line in gr.derivation():
             console.print(f"    {line}")
-    for n in r.notes:
+    if vs is not None:
+        render_viability(console, vs, viability_out)
+    for n in lowering_notes(r) + r.notes:
         console.print(f"  [yellow]note:[/yellow] {n}")
     console.print(f"  wrote {out}/ ({len(r.groups)} policy file(s)) in {seconds:.2f} s"
                   + (f"; plots: {', '.join(str(p) for p in plots)}" if plots else ""))
+
+
+def render_viability(console: Any, vs: ViabilitySet, path: Path | None) -> None:
+    """The viability summary: per policy group the cells with V₀ ≥ α, the network's product set and its bound."""
+    counts = ", ".join(f"{c.members[0]}{'…' if len(c.members) > 1 else ''} {int(c.index.size)}/{c.value.size}"
+                       for c in vs.groups[:4]) + (" …" if len(vs.groups) > 4 else "")
+    console.print(f"  viability set (V₀ ≥ α = {fmt_num(vs.alpha, 6)}, {vs.objective.name}): cells {counts}")
+    split = "α^(1/N)" if vs.network_rule == "product" else "1 − (1 − α)/N"
+    low = ("empty (some subsystem has no cell at α_i)" if vs.network_lower is None
+           else f"network value ≥ {fmt_num(vs.network_lower, 6)} ≥ α there")
+    console.print(f"    network: {vs.network_rule} of the per-subsystem values; the product of the sets at "
+                  f"α_i = {split} = {fmt_num(vs.alpha_i, 6)} (N = {vs.n_subsystems}): {low}")
+    console.print(f"    {vs.concrete}" + (f"; wrote {path}" if path is not None else ""))

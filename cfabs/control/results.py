@@ -4,6 +4,7 @@ with its writers (docs/derivations.md §9).
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -11,10 +12,12 @@ from typing import Any
 
 import numpy as np
 
-from ..dp.objectives import Objective
+from ..dp.objectives import REACH_KINDS, Objective
 from ..dp.streamed import MDP
+from ..errors import UsageError
 from ..network.lift import LiftedNetwork
 from ..spec import Spec
+from ..store.atomic import write_file_atomic
 from ..store.policies import _json_box, write_policy_dir, write_policy_manifest
 
 
@@ -73,7 +76,8 @@ class PolicyGroup:
 
 @dataclass(frozen=True)
 class SubsystemResult:
-    """Per subsystem: its group, initial abstract cell and the worst-case safety probability from it."""
+    """Per subsystem: its group, initial abstract cell and the worst-case value of the objective from it
+    (``Objective.meaning``; the MDPs' row-error correction subtracted)."""
 
     name: str
     group: int
@@ -96,7 +100,8 @@ class Guarantee:
     theorem_bound: float | None  # None: eq. (3.4) could not be evaluated (no certificate; envelope route only)
     combined_bound: float | None
     exit_mass: float | None
-    objective: str = "safety"  # "safety" (a safe box), "closeness" (min-exit, no box) or "reach-avoid"
+    objective: str = "safety"  # "safety" (a safe box), "closeness" (min-exit, no box), "reach-avoid" or
+    # "terminal-reach-avoid"
     closed_loop_exit: float | None = None
     closed_loop_combined: float | None = None
     route: str = "eq. (3.4)"  # how the boxes were shrunk: "envelope" (derivations §18) or by ε ("eq. (3.4)")
@@ -108,7 +113,7 @@ class Guarantee:
         """The probability charged to the closed loop: closed-loop combined bound, or (§18, where it applies)
         only the closed-loop exit mass and row error."""
         cands = [v for v in (self.closed_loop_combined, self.envelope_closed_loop) if v is not None]
-        if self.route == "envelope" and self.objective == "reach-avoid":
+        if self.route == "envelope" and self.objective in REACH_KINDS:
             return self.envelope_closed_loop
         return min(cands) if cands else None
 
@@ -118,7 +123,8 @@ class Guarantee:
 
         safety: network value − bound(eq. (3.4)), or the network value itself on the envelope route (§18.3);
         closeness: 1 − closed-loop combined bound (or, where ε exceeds the sure radius, 1 − closed-loop exit
-        mass − row error); reach-avoid: network value (union) − that term (0 when it is not computed).
+        mass − row error); reach-avoid and terminal reach-avoid: network value (union) − that term (0 when it is
+        not computed).
         """
         if self.objective == "safety":
             if self.route == "envelope":
@@ -188,9 +194,17 @@ class Guarantee:
         if self.objective == "closeness":
             return head + [f"P(‖x(jM) − x̂(jM)‖ < ε for j ≤ {self.horizon} and no abstract sink) ≥ 1 − {cl:.6g} = "
                            f"{self.lower:.6g}"]
+        by = 'its error envelope' if self.route == 'envelope' else f'ε = {self.epsilon:g}'
+        if self.objective == "terminal-reach-avoid":
+            return head + [
+                f"A = every abstract subsystem is in its target (shrunk by {by}) at j = {self.horizon} and outside its "
+                f"avoid set (enlarged alike) at j < {self.horizon}; P(A ∩ no sink) ≥ {self.network_value:.6g} (union "
+                "bound)",
+                "on A ∩ {no sink} ∩ {‖x − x̂‖ < ε at every jM} the concrete network is in its target boxes at "
+                f"{self.horizon}M and avoids at the times jM before",
+                f"P(concrete terminal reach-avoid) ≥ {self.network_value:.6g} − {cl:.6g} = {self.lower:.6g}"]
         return head + [
-            f"A = every abstract subsystem reaches its target (shrunk by "
-            f"{'its error envelope' if self.route == 'envelope' else f'ε = {self.epsilon:g}'}) before its avoid set "
+            f"A = every abstract subsystem reaches its target (shrunk by {by}) before its avoid set "
             f"(enlarged alike) within {self.horizon} steps; P(A ∩ no sink) ≥ {self.network_value:.6g} (union bound)",
             "on A ∩ {no sink} ∩ {‖x − x̂‖ < ε at every jM} the concrete network reaches and avoids at the times jM",
             f"P(concrete reach-avoid) ≥ {self.network_value:.6g} − {cl:.6g} = {self.lower:.6g}"]
@@ -270,6 +284,17 @@ class SynthesisResult:
                         "safe_cells": int(g.safe_mask.sum())} for g in self.groups]
         return m
 
+    def viability(self, alpha: float) -> ViabilitySet:
+        """The stochastic viability set at level ``alpha``: per policy group the cells with V_0 ≥ α, and the
+        network's product of per-subsystem sets at the split level α_i (:class:`ViabilitySet`).
+
+        Raises
+        ------
+        UsageError
+            ``alpha`` is not a number in [0, 1].
+        """
+        return viability_set(self, alpha)
+
     def write(self, out: str | Path, *, force: bool = False) -> Path:
         """Write the policies directory atomically (temporary sibling, then rename)."""
         def fill(d: Path) -> None:
@@ -280,6 +305,165 @@ class SynthesisResult:
             write_policy_manifest(d, self.manifest())  # with the digest of every policy file (store.policies)
 
         return write_policy_dir(out, fill, force=force)
+
+
+def cell_values(g: PolicyGroup) -> np.ndarray:
+    """V_0 of every cell of ``g``'s subsystems as reported: ``value[0]`` minus the group's row-error correction
+    (``error_correction``, the largest over the members), clamped at 0 — as ``SubsystemResult.initial_value``."""
+    return np.clip(np.asarray(g.value[0], dtype=float) - g.error_correction, 0.0, None)
+
+
+def split_level(alpha: float, n: int, rule: str) -> float:
+    """The per-subsystem level α_i whose product set ×_i {V_i ≥ α_i} has network value ≥ ``alpha``.
+
+    ``rule`` "product" (network value Π_i V_i, docs/derivations.md §9): α_i = α^(1/n), so Π_i α_i = α;
+    "union bound" (1 − Σ_i (1 − V_i), §9 and §17): α_i = 1 − (1 − α)/n, so 1 − Σ_i (1 − α_i) = α.
+    An equal split; any α_i with Π α_i ≥ α (or Σ (1 − α_i) ≤ 1 − α) would do.
+    """
+    if n < 1:
+        raise UsageError(f"a network needs at least one subsystem, found {n}", "viability")
+    return float(alpha ** (1.0 / n)) if rule == "product" else float(1.0 - (1.0 - alpha) / n)
+
+
+def network_rule_value(vals: np.ndarray, rule: str) -> float:
+    """The network value of per-subsystem values ``vals`` under ``rule`` ("product" or "union bound")."""
+    v = np.asarray(vals, dtype=float)
+    return float(np.prod(v)) if rule == "product" else float(max(0.0, 1.0 - np.sum(1.0 - v)))
+
+
+@dataclass(frozen=True)
+class ViabilityCells:
+    """One policy group's part of a :class:`ViabilitySet` (its members share the MDP, boxes and value).
+
+    Attributes
+    ----------
+    group, members, file
+        The :class:`PolicyGroup` (index in ``SynthesisResult.groups``), its subsystems and policy file.
+    value : ndarray, shape (n_x,)
+        V_0 per cell (:func:`cell_values`).
+    centres, lo, hi : ndarray, shape (n_x, n)
+        Representative points and cell bounds.
+    alpha, alpha_i : float
+        The level of the per-subsystem set and of the network's product factor (α_i ≥ α).
+    """
+
+    group: int
+    members: list[str]
+    file: str
+    value: np.ndarray
+    centres: np.ndarray
+    lo: np.ndarray
+    hi: np.ndarray
+    alpha: float
+    alpha_i: float
+
+    @property
+    def index(self) -> np.ndarray:
+        """Cells with V_0 ≥ α (the per-subsystem viability set), ascending."""
+        return np.flatnonzero(self.value >= self.alpha)
+
+    @property
+    def network_index(self) -> np.ndarray:
+        """Cells with V_0 ≥ α_i: this subsystem's factor of the network's product set."""
+        return np.flatnonzero(self.value >= self.alpha_i)
+
+    def to_dict(self) -> dict[str, Any]:
+        idx = self.index
+        return {"group": self.group, "members": list(self.members), "file": self.file, "n_x": int(self.value.size),
+                "count": int(idx.size), "index": idx.tolist(), "centre": self.centres[idx].tolist(),
+                "lo": self.lo[idx].tolist(), "hi": self.hi[idx].tolist(), "value": self.value[idx].tolist(),
+                "network_count": int(self.network_index.size), "network_index": self.network_index.tolist()}
+
+
+@dataclass(frozen=True)
+class ViabilitySet:
+    """The stochastic viability set {x̂(0) : V_0(x̂(0)) ≥ α} of a synthesis (issue 25 item 2).
+
+    Per subsystem (policy group) the cells whose value V_0 (:func:`cell_values`) is ≥ α. For the network the value
+    from x̂(0) = (x̂_1, …, x̂_N) is ``network_rule`` of the V_0^i(x̂_i) (product with independent noises for safety
+    and min-exit, else the union bound; ``docs/derivations.md`` §9, §17), so the network set is not a product of
+    per-subsystem sets; it contains the product ×_i {V_0^i ≥ α_i} at the equal split α_i (:func:`split_level`),
+    on which the network value is ≥ ``network_lower`` ≥ α (None: some factor is empty).
+    """
+
+    alpha: float
+    alpha_i: float
+    network_rule: str
+    n_subsystems: int
+    objective: Objective
+    horizon: int
+    groups: list[ViabilityCells]
+    network_lower: float | None
+    concrete: str
+    spec_name: str = ""
+    spec_hash: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        """Everything but the cells (for ``--json``)."""
+        return {"alpha": self.alpha, "objective": self.objective.kind, "objective_name": self.objective.name,
+                "value": f"{self.objective.meaning} from each cell at j = 0 (abstract V_0, MDP row-error correction "
+                         "subtracted)",
+                "horizon": self.horizon,
+                "network": {"rule": self.network_rule, "subsystems": self.n_subsystems, "alpha_i": self.alpha_i,
+                            "split": ("alpha_i = alpha^(1/N)" if self.network_rule == "product"
+                                      else "alpha_i = 1 - (1 - alpha)/N"),
+                            "lower": self.network_lower,
+                            "statement": (f"the network value from x̂(0) is the {self.network_rule} of the per-subsystem "
+                                          "values; the product of the per-subsystem sets at alpha_i (network_index) is "
+                                          "inside the network's viability set, with network value ≥ lower ≥ alpha "
+                                          "there" + ("" if self.network_lower is not None else
+                                                     "; empty: some subsystem has no cell with V_0 ≥ alpha_i"))},
+                "concrete": self.concrete,
+                "groups": [{"members": len(c.members), "first": c.members[0], "count": int(c.index.size),
+                            "n_x": int(c.value.size), "network_count": int(c.network_index.size)}
+                           for c in self.groups]}
+
+    def to_dict(self) -> dict[str, Any]:
+        d = self.summary()
+        d = {"cfabs_viability": 1, "spec_name": self.spec_name, "spec_hash": self.spec_hash, **d,
+             "groups": [c.to_dict() for c in self.groups]}
+        return d
+
+    def write(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON atomically (:func:`cfabs.store.atomic.write_file_atomic`)."""
+        return write_file_atomic(path, json.dumps(self.to_dict(), indent=1) + "\n", option="--viability-out")
+
+
+def viability_set(res: SynthesisResult, alpha: float) -> ViabilitySet:
+    """:meth:`SynthesisResult.viability`."""
+    try:
+        a = float(alpha)
+    except (TypeError, ValueError):
+        raise UsageError(f"the viability level must be a probability in [0, 1], found {alpha!r}", "viability") from None
+    if not (0.0 <= a <= 1.0):
+        raise UsageError(f"the viability level must be a probability in [0, 1], found {alpha!r}; e.g. --viability 0.9",
+                         "viability")
+    n = len(res.subsystems)
+    ai = split_level(a, n, res.network_rule)
+    subs = {s.name: s for s in res.lifted.subsystems}
+    cells: list[ViabilityCells] = []
+    mins: list[float] = []
+    for gi, g in enumerate(res.groups):
+        grid = subs[g.members[0]].state_grid
+        centres = grid.centres()
+        v = cell_values(g)
+        c = ViabilityCells(group=gi, members=list(g.members), file=g.file, value=v, centres=centres,
+                           lo=centres - grid.widths / 2, hi=centres + grid.widths / 2, alpha=a, alpha_i=ai)
+        cells.append(c)
+        sel = v[c.network_index]
+        mins += [float(sel.min()) if sel.size else math.nan] * len(g.members)
+    lower = None if any(math.isnan(m) for m in mins) else network_rule_value(np.array(mins), res.network_rule)
+    gr = res.guarantee
+    if gr is not None and gr.objective == "safety" and gr.route == "envelope":
+        concrete = ("safety on the envelope route: P(concrete network safe) ≥ the network value from every initial "
+                    "state whose cells are in the sets (the envelope starts from the cell-error norm, for any x(0); "
+                    "docs/derivations.md §18.3, §18.5)")
+    else:
+        concrete = ("abstract values only: the concrete guarantee that synthesize prints is computed for the spec's "
+                    "initial state")
+    return ViabilitySet(alpha=a, alpha_i=ai, network_rule=res.network_rule, n_subsystems=n, objective=res.objective,
+                        horizon=res.horizon, groups=cells, network_lower=lower, concrete=concrete,
+                        spec_name=res.spec.name, spec_hash=res.spec.text_hash)
 
 
 def _error_correction(mdp: MDP, T: int) -> float:
