@@ -33,6 +33,7 @@ if TYPE_CHECKING:  # the lazily imported names (``_LAZY``), for type checkers
     from .certification.search import CertifyResult, apply_certificates, certify
     from .conditions.check import CheckReport, check
     from .control.controller import Controller
+    from .control.export import export_controller
     from .control.synthesize import synthesize
     from .guarantee.bound import BoundReport, bound
     from .network.lift import AuxSubsystem, LiftedNetwork, lift
@@ -50,7 +51,7 @@ _LAZY = {
     "BoundReport": ".guarantee.bound", "bound": ".guarantee.bound",
     "CertifyResult": ".certification.search", "apply_certificates": ".certification.search",
     "certify": ".certification.search",
-    "Controller": ".control.controller",
+    "Controller": ".control.controller", "export_controller": ".control.export",
     "simulate": ".simulation.simulate",
     "synthesize": ".control.synthesize",
     "SubsystemMDP": ".store", "build_abstraction": ".store", "load_abstraction": ".store",
@@ -89,6 +90,7 @@ __all__ = [
     "build_abstraction",
     "certify",
     "check",
+    "export_controller",
     "lift",
     "load_abstraction",
     "load_spec",

@@ -86,6 +86,8 @@ COMMANDS: dict[str, LazyCommand] = {
                             "proofs, and test the eq. (3.4) bound."),
     "synthesize": LazyCommand("synthesize", "Safety controllers per subsystem by max-min dynamic programming "
                               "on its MDP (docs/method.md, convention 9)."),
+    "export": LazyCommand("export", "Export the controller for a deployment without cfabs: a JSON lookup table "
+                          "or a C header (docs/controller.md)."),
     "schema": LazyCommand("schema", "Print the JSON Schema of spec version 1, generated from the spec's "
                           "pydantic models."),
     "init": LazyCommand("init", "Write a commented starting spec: one subsystem, one coupling, every optional "
