@@ -93,7 +93,7 @@ def viability_figure(cells: ViabilityCells, grid: BoxGrid, *, axes: tuple[int, i
     ax = fig.subplots()
     if n == 1:
         edges = np.concatenate([cells.lo[:, 0], cells.hi[-1:, 0]])
-        ax.stairs(value, edges, color="C0", linewidth=1.5, label=label)
+        ax.stairs(value, edges, baseline=None, color="C0", linewidth=1.5, label=label)
         ax.axhline(alpha, color="C3", linestyle="--", linewidth=1.0, label=f"α = {alpha:g}")
         for k, (a, b) in enumerate(_runs(inset)):
             ax.axvspan(float(cells.lo[a, 0]), float(cells.hi[b, 0]), color="C2", alpha=0.25,
