@@ -64,6 +64,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_impact.py
 	$(BIN)/python bench/bench_lattice_memory.py
 	$(BIN)/python bench/bench_envelope.py
+	$(BIN)/python bench/bench_certify_small.py
 	$(BIN)/python -m pytest -q -m slow
 
 clean:

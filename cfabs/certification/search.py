@@ -30,6 +30,7 @@ from ..guarantee.constants import theorem_bound
 from ..network.lift import AuxSubsystem, LiftedNetwork, lift
 from ..spec import Certificate, InputPoints, Network, Spec
 from .decomposed import decomposed_search
+from .direct import DIRECT_MAX_STATES, DirectProblem
 from .gain import pattern_search
 from .rounding import exact_summary, rounded_exact
 from .sdp import _Class, _classes, _effective_A, _is_normal, _Problem, gain_is_free, radius_classes
@@ -275,7 +276,8 @@ class _Search:
         self.spec, self.net, self.classes, self.gains = spec, net, classes, gains
         self.fixed, self.free, self.M, self.eps, self.horizon = fixed, free, M, eps, horizon
         self.tol, self.rounds, self.progress, self.label = tol, rounds, progress, label
-        self.prob = _Problem(net, classes, gains, horizon, fixed)
+        small = sum(a.n for a in net.subsystems) <= DIRECT_MAX_STATES  # the same SDP, assembled once
+        self.prob: DirectProblem | _Problem = (DirectProblem if small else _Problem)(net, classes, gains, horizon, fixed)
         b = [c.beta for c in classes]
         self.need_beta = any(x > 0 for x in b)
         self.beta2 = float(sum(a.internal_grid.error("radius") ** 2 for a in net.subsystems))
