@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 from conftest import REPO
 from helpers_cli import invoke
+from spec_texts import STORE_M2
 
 import cfabs
 from cfabs.control.controller import Controller
@@ -102,6 +103,13 @@ def _gain(K: float) -> tuple[cfabs.Spec, Any]:
 def mixed() -> tuple[cfabs.Spec, Any]:
     spec = cfabs.parse_spec(MIXED)
     return spec, _synth(spec, MIXED_SAFE, epsilon=0.0, guarantee=False)
+
+
+@pytest.fixture(scope="module")
+def m2() -> tuple[cfabs.Spec, Any]:
+    """M = 2: the input acts at the second step of each M-step; x̂ follows the lifted (two-step) model."""
+    spec = cfabs.parse_spec(STORE_M2)
+    return spec, _synth(spec, "[-0.8, 0.8]", epsilon=0.0, guarantee=False)
 
 
 @pytest.fixture(scope="module")
@@ -284,16 +292,18 @@ def _reader() -> dict[str, Any]:
     return ns
 
 
+@pytest.mark.parametrize("which", ["mixed", "m2"])
 def test_the_docs_reader_follows_the_controller_with_clipping_and_a_nonlinearity(
-        mixed: tuple[cfabs.Spec, Any], tmp_path: Path) -> None:
-    spec, r = mixed
+        which: str, mixed: tuple[cfabs.Spec, Any], m2: tuple[cfabs.Spec, Any], tmp_path: Path) -> None:
+    spec, r = mixed if which == "mixed" else m2
+    nx, T = int(cfabs.lift(spec).state_offsets[-1]), spec.horizon
     path = export_controller(spec, r, tmp_path / "m.json")
     ns = _reader()
     table = ns["TableController"](path)
     ctrl = Controller(spec, r)
     rng = np.random.default_rng(2)
     for _ in range(300):  # stateless: random states, abstract states (also off the grid) and steps
-        x, xh, j = rng.uniform(-1.2, 1.2, 4), rng.uniform(-1.2, 1.2, 4), int(rng.integers(0, 4))
+        x, xh, j = rng.uniform(-1.2, 1.2, nx), rng.uniform(-1.2, 1.2, nx), int(rng.integers(0, T))
         np.testing.assert_allclose(table.input(list(x), list(xh), j)[0], ctrl.input(x, xh, j), rtol=0, atol=1e-12)
     for i, a in enumerate(cfabs.lift(spec).subsystems):
         for pt in rng.uniform(-1.1, 1.1, (200, a.n)).tolist() + [[1.0] * a.n, [-1.0] * a.n, [0.1] * a.n]:
@@ -301,10 +311,10 @@ def test_the_docs_reader_follows_the_controller_with_clipping_and_a_nonlinearity
     plant = _plant(spec, np.random.default_rng(7))
     events = 0
     for _ in range(40):  # the running controller along closed-loop runs
-        x = rng.uniform(-0.5, 0.5, 4)
+        x = rng.uniform(-0.5, 0.5, nx)
         ctrl.reset(x)
         table.reset(list(x))
-        for _ in range(4):
+        for _ in range(T):
             u = ctrl(x)
             np.testing.assert_allclose(table(list(x)), u, rtol=0, atol=1e-12)
             np.testing.assert_allclose(table.x_hat, ctrl.x_hat, rtol=0, atol=1e-12)
@@ -312,7 +322,7 @@ def test_the_docs_reader_follows_the_controller_with_clipping_and_a_nonlinearity
             x = plant(x, u)
         assert table.clip_events == ctrl.clip_events
         events += ctrl.clip_events
-    assert events > 0  # clipping acted on some runs
+    assert (events > 0) is (which == "mixed")  # clipping acted on some runs of the spec with a large K
 
 
 # ----------------------------------------------------------------------------- the C header
@@ -381,11 +391,12 @@ def _vec(v: Any) -> str:
     return " ".join(repr(float(t)) for t in np.ravel(v))
 
 
-@pytest.mark.parametrize("which", ["mixed", "building"])
+@pytest.mark.parametrize("which", ["mixed", "building", "m2"])
 def test_the_c_header_computes_what_the_controller_does(which: str, mixed: tuple[cfabs.Spec, Any],
+                                                        m2: tuple[cfabs.Spec, Any],
                                                         building: tuple[Path, cfabs.Spec, Path],
                                                         tmp_path: Path) -> None:
-    spec, pol = mixed if which == "mixed" else building[1:]
+    spec, pol = {"mixed": mixed, "m2": m2}[which] if which != "building" else building[1:]
     header = c_header(controller_table(spec, pol))
     exe = _compile(header, tmp_path)
     ctrl = Controller(spec, pol)
