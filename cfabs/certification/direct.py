@@ -478,7 +478,7 @@ def _value(x: np.ndarray, v: _Var) -> np.ndarray:
     if v.kind == "sym":  # the upper triangle by columns, as _x lays it out
         rows, cols, _ = _svec_index(r)
         out = np.zeros((r, r))
-        out[rows, cols] = seg
-        out[cols, rows] = seg
+        out[rows.astype(int), cols.astype(int)] = seg  # (float-typed when empty: r = 0)
+        out[cols.astype(int), rows.astype(int)] = seg
         return out
     return seg.reshape((r, c), order="F")
