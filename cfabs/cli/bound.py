@@ -101,9 +101,9 @@ def run(
         if plot is not None:
             console.print(f"  plot written to {plot}")
         return None
-    with StderrProgress("bound: exit mass") as bar:
+    with StderrProgress("bound") as bar:
         b = bound(s, eps, horizon, quantization=quantization, mdps=mdps, report=rep,  # type: ignore[arg-type]
-                  progress=lambda name, t, total: bar.update(t, total, message=name),
+                  progress=lambda stage, done, total: bar.update(done, total, message=stage),
                   policies=policies, input=input_, adversary=adversary,
                   max_memory=None if max_memory is None else parse_size(max_memory))
     if json_out:

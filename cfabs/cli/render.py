@@ -191,9 +191,11 @@ def fit_table(console: Console, title: str, columns: list[tuple[str, str, int]],
 class StderrProgress:
     """Progress of work that may take long, on stderr (stdout stays clean for pipes and --json).
 
-    On a terminal: a rich bar (transient). Otherwise a heartbeat thread prints a plain line
-    ``LABEL: DONE/TOTAL, N s`` once the work has run ``delay`` seconds and then every
-    ``every`` seconds, and a last line when it ends: a piped run is never silent for long.
+    On a terminal: a rich bar (transient) with DONE/TOTAL, the time left and the time spent. Otherwise a
+    heartbeat thread prints a plain line ``LABEL: MESSAGE: DONE/TOTAL, ETA N s, N s`` once the work has run
+    ``delay`` seconds and then every ``every`` seconds, and a last line when it ends: a piped run is never
+    silent for long. A new total, or fewer steps done than before, starts a new stage: its time left is
+    estimated from its own steps.
     """
 
     def __init__(self, label: str, *, delay: float = 1.0, every: float = 3.0, tty: bool | None = None) -> None:
@@ -202,6 +204,8 @@ class StderrProgress:
         self.t0 = time.perf_counter()
         self.printed = False
         self.state = ""
+        self._stage: tuple[float, int, int | None] = (self.t0, 0, None)  # (start, done at start, total)
+        self._done = 0
         self._bar: Any = None
         self._task: Any = None
         self._stop = threading.Event()
@@ -209,11 +213,28 @@ class StderrProgress:
 
     def __enter__(self) -> StderrProgress:
         self.t0 = time.perf_counter()
+        self._stage = (self.t0, 0, None)
         if self.tty:
-            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+            from rich.table import Column
 
-            self._bar = Progress(TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-                                 TimeElapsedColumn(), console=Console(stderr=True), transient=True)
+            def fixed(width: int) -> Column:  # what is never squeezed on a narrow terminal (the counts, the times)
+                return Column(no_wrap=True, min_width=width, justify="right")
+
+            # 80 columns: the description (cut with "…") 32, bar 12, DONE/TOTAL 9, "ETA" 3, left 7, elapsed 7
+            self._bar = Progress(TextColumn("[bold]{task.description}",
+                                            table_column=Column(no_wrap=True, overflow="ellipsis", max_width=32)),
+                                 BarColumn(bar_width=12, table_column=Column(min_width=12)),
+                                 MofNCompleteColumn(table_column=fixed(9)), TextColumn("ETA", table_column=fixed(3)),
+                                 TimeRemainingColumn(table_column=fixed(7)), TimeElapsedColumn(table_column=fixed(7)),
+                                 console=Console(stderr=True), transient=True)
             self._bar.start()
             self._task = self._bar.add_task(self.label, total=None)
         else:
@@ -227,18 +248,38 @@ class StderrProgress:
             self._line()
             wait = self.every
 
+    def eta(self, now: float | None = None) -> float | None:
+        """Seconds left in the current stage at its rate so far (None before its first step or without a total)."""
+        start, done0, total = self._stage
+        now = time.perf_counter() if now is None else now
+        if not total or self._done <= done0 or now <= start:
+            return None
+        return (total - self._done) * (now - start) / (self._done - done0)
+
     def update(self, done: int | None = None, total: int | None = None, message: str | None = None) -> None:
         """Report ``done`` of ``total`` steps and/or a ``message`` (what is being done now)."""
-        parts = [p for p in (f"{done}/{total}" if done is not None and total else None, message) if p]
-        self.state = ", ".join(parts)
+        new_stage = done is not None and (total != self._stage[2] or done < self._done)
+        if new_stage:
+            self._stage = (time.perf_counter(), done or 0, total)
+        if done is not None:
+            self._done = done
+        parts = [p for p in (message, f"{done}/{total}" if done is not None and total else None) if p]
+        self.state = ": ".join(parts)
         if self._bar is not None:
-            self._bar.update(self._task, completed=done or 0, total=total or None,
-                             description=f"{self.label}: {message}" if message else self.label)
+            description = f"{self.label}: {message}" if message else self.label
+            if new_stage:  # a new task: rich's time left from this stage's steps only (and total None: no count)
+                self._bar.remove_task(self._task)
+                self._task = self._bar.add_task(description, total=total or None, completed=done or 0)
+            else:
+                self._bar.update(self._task, completed=done or 0, total=total or None, description=description)
 
     def _line(self) -> None:
         self.printed = True
-        elapsed = time.perf_counter() - self.t0
-        print(f"{self.label}: {self.state + ', ' if self.state else ''}{elapsed:.0f} s", file=sys.stderr, flush=True)
+        now = time.perf_counter()
+        eta = self.eta(now)
+        left = "" if eta is None or self.state in ("done", "stopped") else f", ETA {eta:.0f} s"
+        print(f"{self.label}: {self.state + left + ', ' if self.state else ''}{now - self.t0:.0f} s",
+              file=sys.stderr, flush=True)
 
     def __exit__(self, *exc: object) -> None:
         if self._bar is not None:

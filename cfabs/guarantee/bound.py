@@ -203,6 +203,9 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
         A fixed ν̂ instead of policies (a representative input of every subsystem).
     adversary : {"safe", "full"}
         Internal inputs of the closed-loop adversary: produced by neighbours inside their assumed sets, or all of W̃.
+    progress : callable, optional
+        ``progress(message, done, total)``: the stage (``message``) and ``done`` of its ``total`` steps
+        (subsystems of the exit masses, :func:`exit_mass`; ``total`` 0 for a stage without counted steps).
     max_memory : int, optional
         Bytes the exit-mass DPs may allocate (the lattice DP's memory plan; None: half the available memory);
         a programme whose smallest piece does not fit is refused before any work.
@@ -228,9 +231,11 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
     alpha_eps = const.alpha * eps ** 2
     raw, branch = theorem_bound(V0, alpha_eps, const.psi, const.kappa, T)
     notes = [single_system_statement(rep, eps, T)] if is_single_system(rep) else []
+    if progress is not None and mdps is not None:
+        progress("opening the MDPs", 0, 0)
     opened = open_exit_mdps(rep, mdps, on_the_fly_limit)
     ex = None if opened is None else exit_mass(rep, cells, T, progress=progress, opened=opened, max_memory=max_memory)
-    closed = _closed_loop(rep, cells, T, mdps, opened, policies, input, adversary, max_memory)
+    closed = _closed_loop(rep, cells, T, mdps, opened, policies, input, adversary, max_memory, progress)
     if ex is None:
         biggest = max(s.aux.mdp_entries() for s in rep.subsystems)
         notes.append(f"exit mass not accounted for: no --mdps given and the largest MDP has {biggest:,} entries "
@@ -240,6 +245,8 @@ def bound(spec: Spec, eps: float | None = None, horizon: int | None = None, *,
                           alpha_eps=alpha_eps, raw_bound=raw, branch=branch, exit=ex, notes=notes,
                           closed_loop=closed, e0=e0)
     if envelope:
+        if progress is not None:
+            progress("sure error envelopes", 0, 0)
         report_ = with_envelope(report_, rep)
     if report_.envelope_applies and ex is None:
         notes.append(f"ε = {eps:g} exceeds the sure distance {report_.sure_radius:.4g} (derivations §18): no distance "

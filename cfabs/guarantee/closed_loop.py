@@ -9,7 +9,7 @@ subsystems; soundness in ``docs/derivations.md`` §16.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -114,10 +114,13 @@ def _assumed_cells(lifted: LiftedNetwork, policies: PolicySet | None) -> dict[st
 
 def closed_loop_exit_mass(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells: list[int], horizon: int, *,
                           policies: PolicySet | None = None, fixed: Any = None,
-                          adversary: str = "safe", max_memory: int | None = None) -> ClosedLoopExit:
+                          adversary: str = "safe", max_memory: int | None = None,
+                          progress: Callable[[str, int, int], None] | None = None) -> ClosedLoopExit:
     """The closed-loop exit mass (module docstring); with ``"safe"`` the smaller of the two assumptions.
 
     ``max_memory``: the lattice DP's memory plan (bytes; None: half the available memory).
+    ``progress(message, done, total)``: after each subsystem's programme, ``done`` of ``total`` = N times the
+    number of assumptions tried (one, or two with ``"safe"`` and policies whose safe cells are not all cells).
     """
     if adversary not in ADVERSARIES:
         raise UsageError(f"adversary must be one of {', '.join(ADVERSARIES)}, found {adversary!r}", "adversary")
@@ -127,16 +130,22 @@ def closed_loop_exit_mass(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells:
     pols = policy_arrays(lifted, T, policies, fixed)
     src = f"policies:{policies.path}" if policies is not None else f"fixed input {fixed!r}"
     every = {a.name: np.ones(a.state_grid.size, dtype=bool) for a in lifted.subsystems}
+    N = len(lifted.subsystems)
     if adversary == "full":
-        per, be = _per_subsystem(lifted, mdps, cells, T, pols, every, None, max_memory)
+        tick = None if progress is None else (lambda i: progress("closed-loop exit mass", i, N))
+        per, be = _per_subsystem(lifted, mdps, cells, T, pols, every, None, max_memory, tick)
         return ClosedLoopExit(per, adversary, src, "—", be)
     options = [("state sets", every)]
     pc = _assumed_cells(lifted, policies)
     if pc is not None and any(not np.array_equal(pc[n], every[n]) for n in every):  # equal cells: the same programme
         options.append(("the policies' safe cells", pc))
     best: ClosedLoopExit | None = None
-    for label, keep in options:
-        per, be = _per_subsystem(lifted, mdps, cells, T, pols, keep, safe_internal_boxes(lifted, keep), max_memory)
+    for o, (label, keep) in enumerate(options):
+        tick = None if progress is None else (
+            lambda i, o=o: progress(f"closed-loop exit mass ({('state sets', 'safe cells')[o]})", o * N + i,
+                                     len(options) * N))
+        per, be = _per_subsystem(lifted, mdps, cells, T, pols, keep, safe_internal_boxes(lifted, keep), max_memory,
+                                 tick)
         cand = ClosedLoopExit(per, adversary, src, label, be)
         if best is None or cand.total < best.total:
             best = cand
@@ -147,13 +156,15 @@ def closed_loop_exit_mass(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells:
 def _per_subsystem(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells: list[int], T: int,
                    pols: dict[str, np.ndarray], keep: dict[str, np.ndarray],
                    wboxes: dict[str, np.ndarray] | None,
-                   max_memory: int | None = None) -> tuple[dict[str, float], dict[str, str]]:
-    """e_i(x̂_i(0)) per subsystem; identical (MDP, policy, mask, B_i) share one programme."""
+                   max_memory: int | None = None,
+                   tick: Callable[[int], None] | None = None) -> tuple[dict[str, float], dict[str, str]]:
+    """e_i(x̂_i(0)) per subsystem; identical (MDP, policy, mask, B_i) share one programme. ``tick(i)``: i
+    subsystems done."""
     cache: dict[tuple[int, bytes, bytes, bytes], tuple[np.ndarray, str]] = {}
     per: dict[str, float] = {}
     backends: dict[str, str] = {}
     wms = None if wboxes is None else internal_masks(lifted.subsystems, wboxes)
-    for a, cell in zip(lifted.subsystems, cells):
+    for i, (a, cell) in enumerate(zip(lifted.subsystems, cells)):
         mdp = mdps[a.name]
         wm = None if wms is None else wms[a.name]
         pol, K = pols[a.name], keep[a.name]
@@ -162,6 +173,8 @@ def _per_subsystem(lifted: LiftedNetwork, mdps: Mapping[str, MDP], cells: list[i
             cache[key] = _programme(mdp, pol, T, wm, K, max_memory)
         e, backends[a.name] = cache[key]
         per[a.name] = 1.0 if cell < 0 else float(e[cell])
+        if tick is not None:
+            tick(i + 1)
     return per, backends
 
 

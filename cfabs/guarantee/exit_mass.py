@@ -93,7 +93,9 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
               max_memory: int | None = None) -> ExitMass | None:
     """Worst-case sink probabilities per subsystem (convention 8), or None when not computable.
 
-    MDPs as :func:`open_exit_mdps` (or already ``opened``).
+    MDPs as :func:`open_exit_mdps` (or already ``opened``). ``progress(message, done, total)`` is called with
+    ``done`` of the ``total`` subsystems finished: after each one, and at each DP step of a programme (members
+    sharing one stored MDP share its programme, so most subsystems of a large network take no time).
     """
     subs = [s.aux for s in report.subsystems]
     got = opened if opened is not None else open_exit_mdps(report, mdps, on_the_fly_limit)
@@ -103,24 +105,30 @@ def exit_mass(report: CheckReport, cells: list[int], horizon: int,
     values: dict[int, np.ndarray] = {}
     per: dict[str, float] = {}
     trunc: dict[str, float] = {}
-    for a, cell in zip(subs, cells):
+    N = len(subs)
+    for i, (a, cell) in enumerate(zip(subs, cells)):
         ab = abstractions[a.name]
         key = id(getattr(ab, "_backend", ab))  # members sharing one stored MDP share its backend
         if key not in values:
-            step = None if progress is None else (lambda t, name=a.name: progress(name, t, horizon))
+            step = None if progress is None else (
+                lambda t, name=a.name, i=i: progress(f"exit mass ({name}, DP {t}/{horizon})", i, N))
             values[key] = _worst_case(ab, horizon, step, max_memory)
         per[a.name] = float(values[key][cell])
         # per step a row of the stored MDP differs from eq:trans_prob by at most its truncation
         # (sparse cutoff) plus (n_x + 1) times the per-entry error bound, in total variation
         entry_error = float(ab.error_bound) + sharing.get(a.name, 0.0)
         trunc[a.name] = float(ab.truncation) + ab.shape[3] * entry_error
+        if progress is not None:
+            progress("exit mass", i + 1, N)
     return ExitMass(per_subsystem=per, truncation=trunc, source=source)
 
 
 def _closed_loop(rep: CheckReport, cells: list[int], T: int, mdps: Any, opened: Opened | None,
                  policies: str | Path | PolicySet | None, input: Any, adversary: str,
-                 max_memory: int | None = None) -> ClosedLoopExit | None:
-    """The closed-loop exit mass under policies or a fixed ν̂ (None when neither is given)."""
+                 max_memory: int | None = None,
+                 progress: Callable[[str, int, int], None] | None = None) -> ClosedLoopExit | None:
+    """The closed-loop exit mass under policies or a fixed ν̂ (None when neither is given); ``progress`` as
+    :func:`cfabs.guarantee.closed_loop.closed_loop_exit_mass`."""
     if policies is None and input is None:
         return None
     if policies is not None and input is not None:
@@ -128,9 +136,11 @@ def _closed_loop(rep: CheckReport, cells: list[int], T: int, mdps: Any, opened: 
     if opened is None:
         raise UsageError("the closed-loop exit mass needs the MDPs: pass --mdps DIR", "mdps")
     ps = policies
+    if progress is not None:
+        progress("reading the policies" if policies is not None else "closed-loop exit mass", 0, 0)
     if policies is not None and not isinstance(policies, PolicySet):
         # paired with the MDP manifest that was verified and loaded, not one re-read from the path (issue 22)
         ps = read_policies(policies, rep.spec, mdps if isinstance(mdps, (str, Path)) else None,
                            mdp_manifest_hash=opened[3])
     return closed_loop_exit_mass(rep.lifted, opened[0], cells, T, policies=ps,  # type: ignore[arg-type]
-                                 fixed=input, adversary=adversary, max_memory=max_memory)
+                                 fixed=input, adversary=adversary, max_memory=max_memory, progress=progress)
