@@ -81,7 +81,7 @@ def run(
     rep = simulate(s, runs=runs, seed=seed, eps=eps, horizon=horizon, mdps=mdps_in, policies=policies_in, input=fixed,
                    scheduler=scheduler, max_memory=None if max_memory is None else parse_size(max_memory))
     if plot is not None:
-        plot_simulation(rep, plot)
+        plot_simulation(rep, plot, safe=_plot_safe_boxes(policies))
     unverified = [str(p) for p in (mdps, policies) if p is not None and no_verify]
     if json_out:
         d = rep.to_dict()
@@ -94,6 +94,19 @@ def run(
             stdout_console().print(f"  [bold yellow]UNVERIFIED[/bold yellow]: the data in {' and '.join(unverified)} "
                                    "were not checked against their recorded digests (--no-verify)")
     return Outcome.of(rep.verdict == "consistent" and not rep.vacuous)
+
+
+def _plot_safe_boxes(policies: Path | None) -> dict[str, Any] | None:
+    """The safe boxes of safety policies (their manifest's ``safe``) for the plot, else None (the plot shows X)."""
+    if policies is None:
+        return None
+    from ..store.policies import load_policies
+
+    manifest = load_policies(policies, verify=False)[1]  # only the boxes, for the plot: the runs used verified data
+    if (manifest.get("objective") or {}).get("kind", "safety") != "safety":
+        return None
+    boxes = manifest.get("safe")
+    return dict(boxes) if isinstance(boxes, dict) else None
 
 
 _LABEL = {"violation": "sup_j ‖x(jM) − x̂(jM)‖ ≥ ε or an abstract subsystem left its state set (sink), j ≤ T_d",

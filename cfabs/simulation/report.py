@@ -174,6 +174,28 @@ class SimulationReport:
         b = self.headline_bound
         return b is None or b >= 1.0
 
+    def coordinate_envelope(self) -> np.ndarray:
+        """Per M-step and state coordinate the sure bound on |x_k(jM) − x̂_k(jM)| before the first exit.
+
+        The envelopes the runs were checked against (:func:`cfabs.guarantee.envelope.subsystem_envelopes`,
+        derivations §18.3), recomputed from the spec: ‖e_i(jM)‖_{P_i} ≤ r_i(j) bounds coordinate k of
+        subsystem i by r_i(j)·sqrt((P_i⁻¹)_kk).
+
+        Returns
+        -------
+        ndarray, shape (T_d + 1, n)
+            Not finite where the envelope gives no bound (an unbounded slope range).
+        """
+        from ..guarantee.envelope import subsystem_envelopes
+        from ..network.lift import lift
+
+        env = subsystem_envelopes(lift(self.spec), self.horizon)
+        r = env.per_step()  # (T_d + 1, N)
+        scale = [np.sqrt(np.diag(np.linalg.inv(P))) for P in env.weights]
+        with np.errstate(invalid="ignore"):  # inf · 0 where a subsystem's bound is infinite
+            cols = [r[:, [i]] * s[None, :] for i, s in enumerate(scale)]
+        return np.concatenate(cols, axis=1) if cols else np.zeros((self.horizon + 1, 0))
+
     def step_quantiles(self, qs: tuple[float, ...] = (0.5, 0.9, 0.99, 1.0)) -> list[dict[str, Any]]:
         """Per M-step: quantiles of ‖x − x̂‖ (unbounded extension) and the fraction of runs in the sink."""
         out = []
