@@ -18,7 +18,8 @@ from cfabs.dp.streamed import reach_avoid_dp, safety_dp, stream_reducer
 from cfabs.errors import UsageError
 from cfabs.spec import parse_spec
 from cfabs.store import load_abstraction, write_abstraction
-from cfabs.store.prism import export_game, game_state
+from cfabs.store.game import export_game
+from cfabs.store.prism import game_state
 
 stormpy = pytest.importorskip("stormpy", reason="stormpy (optional test dependency) is not installed")
 

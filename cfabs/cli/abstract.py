@@ -11,6 +11,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TaskID, TaskP
 
 from ..errors import AbstractionError
 from ..network.lift import lift
+from ..report.members import describe_members
 from ..spec import Spec, load_spec
 from ..store.atomic import check_writable
 from ..store.formats import DEFAULT_CHUNK_BYTES, DEFAULT_FORMAT, DEFAULT_MAX_ENTRIES, FORMATS, fmt_bytes
@@ -126,7 +127,7 @@ def run(
 
 def _export_game(out: Path, loaded: Spec) -> Path:
     """The adversarial export of a just-written prism directory into ``out/game`` (:func:`cfabs.store.prism.export_game`)."""
-    from ..store.prism import export_game
+    from ..store.game import export_game
 
     export_game(out, out / "game", horizon=loaded.horizon)
     return out / "game"
@@ -169,17 +170,17 @@ def render_plan(plan: AbstractionPlan, console: Console) -> None:
     for g in plan.groups:
         e = g.est
         names = [a.name for a in g.members]
-        label = names[0] if len(names) == 1 else f"{names[0]}…{names[-1]} ×{len(names)}"
+        label = names[0] if len(names) == 1 else f"{describe_members(names)} ({len(names)})"
         nx, nw, nu, _ = e.shape
         rows.append([label, f"{nx}·{nw}·{nu}", f"{e.entries:.3g}", fmt_bytes(e.dense_bytes), fmt_bytes(e.paper_bytes),
                      fmt_bytes(e.disk_bytes) + (" implicit" if e.implicit else "")])
     fit_table(console, f"{lifted.spec.name}: finite MDPs, M = {lifted.M}, format {plan.format}, {plan.workers} worker(s)",
               columns, rows)
     console.print("  entries and dense include the sink column; Table 1 = 8·n_x²·n_w·n_u bytes (the paper's convention); "
-                  "identical subsystems (×k) are built once")
+                  "identical subsystems share one row and are built once ((k) counts them)")
     implicit = [g for g in plan.groups if g.est.implicit]
     if implicit:
-        names = [f"{g.aux.name}" + (f" (×{len(g.members)})" if len(g.members) > 1 else "") for g in implicit]
+        names = [describe_members([a.name for a in g.members]) for g in implicit]
         console.print(f"  implicit: {', '.join(names[:5])}{' …' if len(names) > 5 else ''} — more than "
                       f"--max-entries {plan.max_entries:.3g} probabilities, so only the lattice plan (and the lattices "
                       "shared by all states) is written; bound, synthesize and simulate run the implicit lattice DP on it")

@@ -242,7 +242,7 @@ def _build_into(d: Path, plan: AbstractionPlan, fmt: str, cutoff: float, progres
         stem = f"{gi:03d}-{g.aux.name}"
         if fmt == "prism":
             writers.append(PrismWriter(d, stem, g.plan.shape, init_cells(lifted, g.members),
-                                       tuple(int(c) for c in g.aux.state_grid.counts)))
+                                       tuple(int(c) for c in g.aux.state_grid.counts), grid=g.aux.state_grid))
         elif fmt == "sparse":
             writers.append(_OrderedWriter(d, stem, fmt, g.plan.shape, init_cells(lifted, g.members),
                                           tuple(int(c) for c in g.aux.state_grid.counts)))
