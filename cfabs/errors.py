@@ -27,19 +27,24 @@ class SpecIssue:
         What was expected, what was found, and (where possible) a fix.
     line, column : int or None
         1-based position of the offending value in the file.
+    subject : str or None
+        The name of the subsystem the path is inside (``subsystems[3]`` is ``room4``), when it has one.
     """
 
     path: str
     message: str
     line: int | None = None
     column: int | None = None
+    subject: str | None = None
 
     def format(self, source: str | None = None) -> str:
-        """``file:line:column: path: message``."""
+        """``file:line:column: path: message (subsystem 'name')``."""
         where = source or "<spec>"
         if self.line is not None:
             where += f":{self.line}:{self.column or 1}"
         loc = f" {self.path}:" if self.path else ""
+        if self.subject and repr(self.subject) not in self.message:
+            return f"{where}:{loc} {self.message} (subsystem {self.subject!r})"
         return f"{where}:{loc} {self.message}"
 
 

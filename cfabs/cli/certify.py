@@ -12,6 +12,7 @@ import typer
 
 from ..conditions.check import check
 from ..errors import CertificateError, InternalError, UsageError
+from ..report.members import describe_members, group_rows
 from ..spec import load_spec, write_spec_atomic
 from .outcome import Outcome
 from .render import StderrProgress, fmt_num, print_json, stdout_console, styled
@@ -20,6 +21,7 @@ if TYPE_CHECKING:
     from rich.console import Console
 
     from ..certification.search import CertifyResult
+    from ..conditions.check import CheckReport
 
 
 def run(
@@ -126,23 +128,28 @@ def render(result: CertifyResult, written: Path | None, console: Console) -> Non
         console.print(f"  decomposed: {sc.get('classes')} local SDPs, ‖G_a‖ ≤ {fmt_num(sc.get('coupling_norm'))}, "
                       f"ξ = {fmt_num(sc.get('xi'))}, ζ = {fmt_num(sc.get('zeta'))}, ν = {fmt_num(sc.get('nu'))}")
     if "kappa_hat" in sc:
-        pis = ", ".join(f"{k}: {fmt_num(v)}" for k, v in list(sc.get("pi", {}).items())[:8])
-        console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))}, π = {{{pis}}}, μ̄ = {fmt_num(sc.get('mu_bar'))}, "
-                      f"gains: {sc.get('gains')}, scale: {fmt_num(sc.get('scale', 1.0))}, "
-                      f"reduced network LMI: {sc.get('reduced_network_lmi')}")
+        console.print(f"  κ̂ = {fmt_num(sc.get('kappa_hat'))} (the local LMIs' factor: each V_i decreases by κ_i = "
+                      f"1 − κ̂ per M steps, eq. (3.2)); {_gains(sc.get('gains'))}"
+                      + ("" if sc.get("mu_bar") is None else f"; μ̄ = {fmt_num(sc.get('mu_bar'))} (eq. (4.6))")
+                      + ("" if sc.get("scale", 1.0) == 1.0 else f"; scale {fmt_num(sc.get('scale'))}")
+                      + ("; network LMI eq. (4.8) reduced to G_a's eigenvalues (one scalar class, normal G_a)"
+                         if sc.get("reduced_network_lmi") else ""))
+        console.print(f"  π (S-procedure multiplier of each local LMI): {_pi_by_members(rep)}")
     local = [s.local_lmi.margin for s in rep.subsystems if s.local_lmi is not None]
     console.print(f"  smallest local margin {fmt_num(min(local))}, compositional margin {fmt_num(rep.compositional_lmi.margin)}")
     ex = sc.get("exact", {})
     if ex:
         digits = f", certificates rounded to {sc['digits']} significant digits" if "digits" in sc else ""
-        console.print(f"  exact verification: {ex.get('status')} (local: {ex.get('local')}, eq. (4.8): {ex.get('network')})"
-                      f"{digits}")
+        counts = ", ".join(f"{n} {k.replace('_', ' ')}" for k, n in (ex.get("local") or {}).items())
+        console.print(f"  exact verification: {ex.get('status')} (local LMIs: {counts or 'none'} of {len(rep.subsystems)}; "
+                      f"eq. (4.8): {str(ex.get('network')).replace('_', ' ')}){digits}")
     if b.vacuous:
         console.print(f"  [yellow]eq. (3.4) bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} — "
                       "vacuous: the certificates hold but give no closeness guarantee[/yellow]")
+        source = f"cfabs bound {b.spec.source} " if b.spec.source is not None else None
         for n in b.notes:
-            if n.startswith("vacuous"):
-                console.print(f"  {n}")
+            if n.startswith("vacuous"):  # the advice names the certified file, the one to run `bound` on
+                console.print(f"  {n.replace(source, f'cfabs bound {written} ') if source and written else n}")
     else:
         console.print(f"  eq. (3.4) bound at ε = {fmt_num(b.epsilon)}, T_d = {b.horizon}: {fmt_num(b.bound, 6)} "
                       f"→ P(close) ≥ {100 * b.probability:.3f}% (theorem only; `cfabs bound --mdps` adds the exit mass)")
@@ -153,3 +160,20 @@ def render(result: CertifyResult, written: Path | None, console: Console) -> Non
         console.print(f"  sure distance before the first exit (docs/derivations.md §18): {star}"
                       f"{fmt_num(b.sure_radius, 4)} in all; {tail}")
     console.print(f"  written to {written}")
+
+
+def _gains(label: object) -> str:
+    """What the search's gain label means for K_i in u = K_i(x − x̂) + ν̂."""
+    return {"zero": "K = 0 (the abstract input alone)", "sdp": "K from the SDP where B_i is invertible, LQR elsewhere",
+            "lqr": "K = the LQR gain"}.get(str(label), f"gains: {label}")
+
+
+def _pi_by_members(rep: CheckReport) -> str:
+    """``room1, room6: 0.6312; room2, room5: 6.604; …``: every subsystem under the π its certificate holds."""
+    names, values = [], []
+    for sc in rep.subsystems:
+        cert = sc.aux.certificate
+        names.append(sc.aux.name)
+        values.append("-" if cert is None else fmt_num(cert.pi))
+    groups = group_rows(names, values)
+    return "; ".join(f"{describe_members(members)}: {values[first]}" for members, first in groups)

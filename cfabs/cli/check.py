@@ -11,9 +11,11 @@ from rich.console import Console
 
 from ..conditions.check import CheckReport, SubsystemCheck, check, unchosen_m
 from ..conditions.lmi import DEFAULT_TOL
+from ..conditions.pitfalls import grouped
 from ..errors import SpecError
 from ..network.grid import Quantization
 from ..report import ci_report
+from ..report.members import describe_members
 from ..spec import load_spec
 from .outcome import Outcome
 from .render import emit, fit_table, fmt_box, fmt_matrix, fmt_num, print_json, stdout_console, styled
@@ -111,7 +113,7 @@ def render(report: CheckReport, console: Console) -> None:
     rows = []
     for names, s in _grouped(report):
         a = s.aux
-        label = names[0] if len(names) == 1 else f"{names[0]} … {names[-1]} ({len(names)})"
+        label = names[0] if len(names) == 1 else f"{describe_members(names)} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
         margin = fmt_num(s.local_lmi.margin, 3) if s.local_lmi is not None else (s.problem or "no certificate")
         cells = [label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
@@ -122,6 +124,9 @@ def render(report: CheckReport, console: Console) -> None:
                          ex.status if ex.status == "holds" else f"fails (pivot {ex.pivot})")
         rows.append(cells)
     fit_table(console, title, columns, rows, legend={"LMI": "local LMI (eq. (5.8) / eq. (5.7))", "Σ": "noise covariance",
+                                                     "α_i": "V_i ≥ α_i‖x_i − x̂_i‖²",
+                                                     "κ_i": "decrease rate of V_i per M steps, 1 − κ̂_i "
+                                                            "(κ̂_i: the certificate's LMI factor; eq. (3.2))",
                                                      "ψ_i/q²": "ψ_i per squared quantization error"},
               narrow_hint="`cfabs lift` shows them")
     comp = report.compositional_lmi
@@ -149,6 +154,8 @@ def render(report: CheckReport, console: Console) -> None:
     emit(console, f"  well-posed interconnection: {styled('holds' if report.well_posed else 'fails')}")
     for p in report.problems:
         emit(console, f"  [yellow]note:[/yellow] {p}")
+    for names, h in grouped(report.hints):
+        emit(console, f"  [cyan]hint:[/cyan] {describe_members(names)}: {h.field}: {h.message}")
     emit(console, f"  verdict: {styled(report.verdict)}"
                   + ("" if report.passed or all(s.aux.certificate is not None for s in report.subsystems)
                      else " — run `cfabs certify` to find the missing certificates"))

@@ -8,6 +8,7 @@ from typing import Annotated
 import typer
 
 from ..network.lift import lift
+from ..report.members import describe_members, group_rows
 from ..spec import load_spec
 from ..spec.network import nonzeros
 from .outcome import Outcome
@@ -27,17 +28,17 @@ def run(
     console = stdout_console()
     columns = [("subsystem", "left", 0), ("Ã", "left", 0), ("B", "left", 2), ("D̃", "left", 1), ("Σ", "left", 3),
                ("W̃", "left", 0), ("n_x", "right", 0), ("n_u", "right", 0), ("n_w", "right", 0), ("entries", "right", 0)]
-    rows: list[list[str]] = []
-    prev = None
-    for a in net.subsystems:
-        row = [fmt_matrix(a.A), fmt_matrix(a.B), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
-               f"{a.state_grid.size:,}", f"{a.inputs.shape[0]:,}",
-               f"{a.internal_grid.size:,}" + (" (exact)" if a.internal_grid.exact and a.p else ""), fmt_count(a.mdp_entries())]
-        if row == prev:
-            continue  # identical to the previous subsystem (e.g. from count:); shown once
-        prev = row
-        rows.append([a.name, *row])
-    fit_table(console, f"{spec} — M = {net.M}, {net.N} subsystems", columns, rows,
+    printed = [(fmt_matrix(a.A), fmt_matrix(a.B), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
+                f"{a.state_grid.size:,}", f"{a.inputs.shape[0]:,}",
+                f"{a.internal_grid.size:,}" + (" (exact)" if a.internal_grid.exact and a.p else ""), fmt_count(a.mdp_entries()))
+               for a in net.subsystems]
+    # subsystems whose printed rows are equal share one row, and the row names every one of them
+    groups = group_rows([a.name for a in net.subsystems], printed)
+    rows = [[describe_members(names) + (f" ({len(names)})" if len(names) > 1 else ""), *printed[first]]
+            for names, first in groups]
+    shared = ("" if len(rows) == net.N else
+              f" in {len(rows)} rows (subsystems with equal rows share one, (k) counts them; --json lists each)")
+    fit_table(console, f"{spec} — M = {net.M}, {net.N} subsystems{shared}", columns, rows,
               legend={"Σ": "noise covariance", "n_x, n_u, n_w": "grid points of state, input, internal input",
                       "entries": "MDP probabilities n_x·n_u·n_w·(n_x + 1)"}, narrow_hint="--json shows them")
     G = net.G_net  # dense or CSR; the dense G_a only when it is small enough to print

@@ -8,6 +8,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from ..report.members import describe_members
 from ..spec import load_spec
 from .outcome import Outcome
 from .parse import check_number, parse_size, warn_unverified
@@ -93,7 +94,7 @@ def run(
         if unverified:
             stdout_console().print(f"  [bold yellow]UNVERIFIED[/bold yellow]: the data in {' and '.join(unverified)} "
                                    "were not checked against their recorded digests (--no-verify)")
-    return Outcome.of(rep.verdict == "consistent" and not rep.vacuous)
+    return Outcome.of(rep.verdict == "consistent")
 
 
 def _plot_safe_boxes(policies: Path | None) -> dict[str, Any] | None:
@@ -119,6 +120,9 @@ def render(r: SimulationReport, plot: Path | None = None) -> None:
     console.print(f"[bold]{r.spec.source or r.spec.name}[/bold] — {r.spec.name}: {r.runs:,} runs, seed {r.seed}, "
                   f"ε = {fmt_num(r.epsilon)}, T_d = {r.horizon} (k = jM, M = {r.M}), inputs: {r.input_mode}, "
                   f"{r.seconds:.2f} s")
+    dist = _disturbance_line(r)
+    if dist:
+        console.print(dist)
     columns = [("event", "left", 0), ("runs", "right", 1), ("frequency", "right", 0), ("99% interval", "right", 0),
                ("bound", "right", 0), ("bound of", "left", 2), ("check", "left", 0)]
     rows = []
@@ -142,7 +146,10 @@ def render(r: SimulationReport, plot: Path | None = None) -> None:
         console.print(f"  synthesized safety on the concrete network: {1 - r.safety['unsafe_runs'] / r.runs:.5f} of the runs "
                       f"stayed in the safe boxes" + ("" if g is None else f" (guarantee ≥ {fmt_num(float(g), 6)})"))
     if r.guarantee_problem:
-        console.print(f"  [yellow]{r.guarantee_problem}[/yellow]")
+        tested = r.safety is not None and r.safety.get("guarantee") is not None
+        console.print("  [yellow]no closeness bound (eq. (3.4) and the exit mass are not tested)"
+                      + (", the synthesized guarantee above is" if tested else "") + ":[/yellow] "
+                      + r.guarantee_problem.removeprefix("no guarantee: "))
     elif r.vacuous:
         console.print("  [yellow]note:[/yellow] the bound is vacuous (≥ 1): nothing to test against")
     for n in r.notes:
@@ -151,3 +158,12 @@ def render(r: SimulationReport, plot: Path | None = None) -> None:
         console.print(f"  plot written to {plot}")
     style = {"VIOLATED": "bold red", "consistent": "bold green"}.get(r.verdict, "bold yellow")
     console.print(f"  verdict: [{style}]{r.verdict}[/{style}]")
+
+
+def _disturbance_line(r: SimulationReport) -> str | None:
+    """Which disturbance sequence the runs play, when the spec has one."""
+    names = [s.name for s in r.spec.subsystems if s.disturbance is not None]
+    if not names:
+        return None
+    return (f"  disturbance d(k) of {describe_members(names)}: drawn independently at every step, uniformly from its "
+            "disturbance set (seeded with the runs); x̂ sees Π_d(d(k)) (docs/derivations.md §14)")

@@ -11,6 +11,7 @@ import typer
 
 from ..dp.objectives import REACH_KINDS
 from ..dp.streamed import DEFAULT_CACHE_BYTES
+from ..report.members import describe_members
 from ..spec import load_spec
 from ..store.atomic import check_writable
 from .outcome import Outcome
@@ -188,7 +189,7 @@ def render(r: SynthesisResult, out: Path, plots: list[Path], seconds: float, vs:
     rows = []
     for g in r.groups:
         vals = [r.subsystems[n].initial_value for n in g.members]
-        label = g.members[0] if len(g.members) == 1 else f"{g.members[0]}…{g.members[-1]} ×{len(g.members)}"
+        label = g.members[0] if len(g.members) == 1 else f"{describe_members(g.members)} ({len(g.members)})"
         v = near_one(min(vals)) if len(set(vals)) == 1 else f"{near_one(min(vals))}…{near_one(max(vals))}"
         nx, nw, nu, _ = g.shape
         nadv = int(g.internal_mask.sum()) if g.internal_mask is not None else nw

@@ -30,6 +30,7 @@ from .lmi import (
     network_lmi,
     psi_coefficient,
 )
+from .pitfalls import GridHint, grid_hints
 
 if TYPE_CHECKING:  # cfabs.conditions.exact (rational arithmetic) is imported only by check(..., exact=True)
     from .exact import ExactOutcome, ExactReport
@@ -110,6 +111,7 @@ class CheckReport:
     quantization: Quantization
     problems: list[str] = field(default_factory=list)
     exact: ExactReport | None = None  # with check(..., exact=True): the exact rational decisions
+    hints: list[GridHint] = field(default_factory=list)  # grid pitfalls (no zero input, x0 off centre): no verdict
 
     def exact_outcome(self, i: int | None) -> ExactOutcome | None:
         """Exact outcome of subsystem i's local LMI (``None``: of ``Con_1a``), when computed."""
@@ -158,6 +160,7 @@ class CheckReport:
                 "well_posed": self.well_posed,
             },
             "problems": list(self.problems),
+            "hints": [h.to_dict() for h in self.hints],
         }
 
 
@@ -227,7 +230,8 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     if needed and spec.mu_bar is None:
         problems.append("network.mu_bar is required because some internal grid has beta > 0 (eq. (4.6))")
     report = CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
-                         well_posed=well_posed(net, problems), quantization=quantization, problems=problems)
+                         well_posed=well_posed(net, problems), quantization=quantization, problems=problems,
+                         hints=grid_hints(spec, net))
     if not exact:
         return report
     from .exact import exact_check

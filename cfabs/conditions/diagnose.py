@@ -63,7 +63,8 @@ def vacuity_advice(t: BoundTerms, alpha_eps: float, source: str = "SPEC") -> str
     horizon = (f"; the ψ terms accumulate over T_d = {t.horizon} steps: a shorter --horizon helps"
                if name != "V₀ (initial state vs its abstract cell)" and t.branch == 1 else "")
     return (f"vacuous: the theorem's bound is ≥ 1; its terms are {shares} (dominant: {name}) against α(ε) = "
-            f"{alpha_eps:.3g}; {fix}, or increase ε{horizon}. "
+            f"{alpha_eps:.3g}; {fix}{horizon} (a larger ε also lowers this bound, but every safe box a controller "
+            "may use shrinks by ε: trade it, don't just raise it). "
             f"`cfabs bound {source} --sweep delta=... --sweep eps=...` shows where the bound becomes useful")
 
 

@@ -15,6 +15,7 @@ from ..conditions.exact import exact_check
 from ..conditions.lmi import Outcome, certificate_of, network_lmi_matrix, x_blocks
 from ..errors import CertificateError, InternalError, SpecError
 from ..network.lift import block_diag_csr
+from ..report.members import describe_members
 from ..spec import Certificate, Spec
 
 #: ‖G_aᵀX11 + X12ᵀ‖₂ by a dense SVD up to this many entries, else a proved sparse upper bound (_psi_beta)
@@ -227,11 +228,12 @@ def require_certified(report: CheckReport) -> None:
     """Raise :class:`CertificateError` naming every failing or missing condition."""
     if report.passed:
         return
-    lines = []
+    missing = [s.aux.name for s in report.subsystems if s.local_lmi is None and not s.problem]
+    lines = [f"{describe_members(missing)}: no certificate"] if missing else []
     for s in report.subsystems:
-        if s.local_lmi is None:
-            lines.append(f"{s.aux.name}: {s.problem or 'no certificate'}")
-        elif not s.local_lmi.holds:
+        if s.local_lmi is None and s.problem:
+            lines.append(f"{s.aux.name}: {s.problem}")
+        elif s.local_lmi is not None and not s.local_lmi.holds:
             lines.append(f"{s.aux.name}: local LMI {s.local_lmi.status} (margin {s.local_lmi.margin:.3g})")
     comp = report.compositional_lmi
     if comp is not None and not comp.holds:

@@ -281,8 +281,23 @@ def exact_internal_grid(G_rows: Any, state_grids: list[BoxGrid], max_points: int
 
 
 def input_points_from_width(box: np.ndarray, widths: np.ndarray) -> np.ndarray:
-    """Representative inputs: centres of the uniform cells of the input box."""
-    return box_grid(box, widths).centres()
+    """Representative inputs: centres of the uniform cells of the input box, one row per input.
+
+    Each centre is the weighted mean (lo (2n − 2k − 1) + hi (2k + 1)) / 2n of the box ends rather than
+    lo + (k + ½)·width, so that the middle cell of a symmetric box is exactly 0 (not 2.8e-17: a zero input
+    that prints and compares as zero).
+    """
+    g = box_grid(box, widths)
+    axes = []
+    for d in range(g.dim):
+        n = int(g.counts[d])
+        k = np.arange(n, dtype=float)
+        lo, hi = float(box[d, 0]), float(box[d, 1])
+        axes.append((lo * (2 * n - 2 * k - 1) + hi * (2 * k + 1)) / (2 * n))
+    if not axes:
+        return g.centres()
+    mesh = np.meshgrid(*axes, indexing="ij")
+    return np.stack([m.ravel() for m in mesh], axis=1)
 
 
 @dataclass(frozen=True)

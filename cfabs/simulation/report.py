@@ -156,11 +156,13 @@ class SimulationReport:
 
     @property
     def verdict(self) -> str:
-        """``VIOLATED`` (some interval lies above its bound), ``no guarantee`` (no bound), or ``consistent``."""
+        """``VIOLATED`` (some interval lies above its bound), ``no guarantee`` (no event has a bound below 1), or
+        ``consistent`` (every bounded event's frequency is consistent with its bound; e.g. the synthesized safety
+        guarantee alone, when eq. (3.4) has no certificates)."""
         checks = self.checks
         if any(c.violated for c in checks):
             return "VIOLATED"
-        if self.theorem_bound is None:
+        if not any(c.bound is not None and c.bound < 1.0 for c in checks):
             return "no guarantee"
         return "consistent"
 

@@ -77,7 +77,7 @@ def pydantic_issues(exc: ValidationError, data: Any, smap: SourceMap) -> list[Sp
             if "input" in err and kind not in ("value_error",) and not isinstance(err["input"], (dict, list)):
                 msg += f", found {err['input']!r}"
             line, col = smap.locate(loc)
-        issues.append(SpecIssue(format_path(loc), msg, line, col))
+        issues.append(SpecIssue(format_path(loc), msg, line, col, smap.subject(loc)))
     if not issues:  # never an error without a reason
         issues = [SpecIssue(format_path(_yaml_loc(tuple(e["loc"]), data)), e["msg"], *smap.locate(_yaml_loc(tuple(e["loc"]), data)))
                   for e in errors]

@@ -148,7 +148,7 @@ def parse_spec(text: str | bytes, source: str | FsPath | None = None, *, limits:
 def _issue_factory(smap: SourceMap) -> Issue:
     def issue(path: Path, message: str) -> SpecIssue:
         line, col = smap.locate(path)
-        return SpecIssue(format_path(path), message, line, col)
+        return SpecIssue(format_path(path), message, line, col, smap.subject(path))
 
     return issue
 

@@ -423,7 +423,7 @@ class Spec:
     def issue(self, path: Path, message: str) -> SpecIssue:
         """A :class:`SpecIssue` positioned at ``path`` in this spec's file."""
         line, col = self.source_map.locate(path)
-        return SpecIssue(format_path(path), message, line, col)
+        return SpecIssue(format_path(path), message, line, col, self.source_map.subject(path))
 
     def path_of(self, i: int, *rest: str | int) -> Path:
         """YAML path of field ``rest`` of expanded subsystem ``i``."""

@@ -223,8 +223,34 @@ def subsystem_issues(k: int, s: Subsystem, M: MValue, issue: Issue) -> list[Spec
     def bad(rel: Path, msg: str) -> None:
         out.append(issue(base + rel, msg))
 
+    suspect_A = _A_disagrees(s)
+    if suspect_A is not None:  # one wrong A, not a wrong D, R and sets: report A alone
+        bad(("A",), suspect_A)
+        return out
     _dynamics_issues(s, M, bad, out, issue)
     _set_issues(s, bad)
     _grid_issues(s, M, bad)
     _certificate_issues(s, M, bad)
     return out
+
+
+def _A_disagrees(s: Subsystem) -> str | None:
+    """A message when A's size disagrees with every other field that fixes n (at least two, all agreeing), else None.
+
+    The state dimension n is read from A, so a mistyped A would otherwise be reported as wrong rows of D, R,
+    B, c and a wrong number of state intervals.
+    """
+    others: dict[str, int] = {"R": s.R.shape[0], "sets.state": s.sets.state.shape[0]}
+    if s.B is not None:
+        others["B"] = s.B.shape[0]
+    if s.D is not None:
+        others["D"] = s.D.shape[0]
+    if s.c is not None:
+        others["c"] = s.c.size
+    sizes = set(others.values())
+    n = s.A.shape[0]
+    if len(sizes) != 1 or s.A.shape[1] != n or n in sizes:  # a non-square A is reported as such
+        return None
+    (m,) = sizes
+    return (f"A is {shape_of(s.A)}, but {', '.join(others)} all describe n = {m} state(s): expected A to be {m}x{m}; "
+            f"fix A (or, if the subsystem really has {n} states, {', '.join(others)})")

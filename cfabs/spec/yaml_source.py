@@ -39,6 +39,13 @@ class SourceMap:
 
     values: dict[Path, tuple[int, int]] = field(default_factory=dict)
     keys: dict[Path, tuple[int, int]] = field(default_factory=dict)
+    names: dict[int, str] = field(default_factory=dict)  # subsystems[k].name, to name a subsystem in messages
+
+    def subject(self, path: Path) -> str | None:
+        """The name of the subsystem ``path`` lies in (``('subsystems', 3, 'A')`` -> ``'room4'``), if it has one."""
+        if len(path) >= 2 and path[0] == "subsystems" and isinstance(path[1], int):
+            return self.names.get(path[1])
+        return None
 
     def locate(self, path: Path, *, key: bool = False) -> Position:
         """Position of ``path`` or of its longest known prefix."""
@@ -330,6 +337,8 @@ class _Builder:
                 self.issues.append(SpecIssue(format_path(kpath), "duplicate key; each key may appear once", line, col))
             self.smap.keys[kpath] = (line, col)
             out[key] = self.build(vnode, kpath)
+        if len(path) == 2 and path[0] == "subsystems" and isinstance(path[1], int) and isinstance(out.get("name"), str):
+            self.smap.names[path[1]] = out["name"]
         return out
 
     def build(self, node: Node, path: Path) -> Any:
