@@ -16,7 +16,7 @@ from cfabs.conditions.diagnose import bound_terms
 from cfabs.guarantee.constants import theorem_bound
 
 COMMANDS = typer.main.get_command(app).commands  # type: ignore[attr-defined]
-README = (REPO / "README.md").read_text()
+README = (REPO / "docs" / "reference.md").read_text()  # the commands' reference (moved out of README.md, issue 24)
 
 
 def options(name: str) -> set[str]:

@@ -130,16 +130,17 @@ def _closeness(bound: float) -> str:
 def render(b: BoundReport) -> None:
     console = stdout_console()
     c = b.constants
-    console.print(f"[bold]{b.spec.source or b.spec.name}[/bold] — {b.spec.name}: ε = {fmt_num(b.epsilon)}, "
+    console.print(f"[bold]{b.spec.source or b.spec.name}[/bold] — {b.spec.name}: ε = {fmt_num(b.epsilon)} "
+                  f"(‖x − x̂‖ over all {b.spec.N} subsystems' states together), "
                   f"T_d = {b.horizon} (k = jM, M = {b.M}), quantization = {b.quantization}")
     table = Table(show_header=False, box=None, padding=(0, 2))
     table.add_column(overflow="fold")
     table.add_column(overflow="fold")  # long values wrap at spaces; a number is folded, never cut with "…"
     table.add_row("α(ε) = α·ε²", f"{fmt_num(c.alpha)}·ε² = {fmt_num(b.alpha_eps)}")
-    table.add_row("κ̂ (network: κ(r) = κ̂·r)", fmt_num(c.kappa))
+    table.add_row("κ (network rate, (1 − μ̄)·min_i κ_i)", fmt_num(c.kappa))
     table.add_row("ψ = Σμ_iψ_i + ψ_β", f"{fmt_num(c.psi_local)} + {fmt_num(c.psi_beta)} = {fmt_num(c.psi)}")
     table.add_row("V(a, â)", fmt_num(b.V0))
-    table.add_row("branch of eq. (3.4)", f"{b.branch} (α(ε) {'≥' if b.branch == 1 else '<'} ψ/κ̂ = {fmt_num(c.psi / c.kappa)})")
+    table.add_row("branch of eq. (3.4)", f"{b.branch} (α(ε) {'≥' if b.branch == 1 else '<'} ψ/κ = {fmt_num(c.psi / c.kappa)})")
     table.add_row("theorem bound", f"{fmt_num(b.bound, 6)}  →  " + _closeness(b.bound))
     if b.exit is not None:
         table.add_row("exit mass (worst case)", f"{fmt_num(b.exit.total, 6)}  ({b.exit.source})")

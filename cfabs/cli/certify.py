@@ -156,9 +156,11 @@ def render(result: CertifyResult, written: Path | None, console: Console) -> Non
     if b.sure_radius is not None:
         tail = (f"ε = {fmt_num(b.epsilon)} exceeds it, so the guarantee is the exit mass alone (`cfabs bound --mdps`)"
                 if b.envelope_applies else f"ε = {fmt_num(b.epsilon)} does not exceed it: eq. (3.4) is the guarantee")
-        star = "" if b.eps_star_T is None else f"ε*_T = {fmt_num(b.eps_star_T, 4)}, "
-        console.print(f"  sure distance before the first exit (docs/derivations.md §18): {star}"
-                      f"{fmt_num(b.sure_radius, 4)} in all; {tail}")
+        env = None if b.envelope is None else b.envelope.network_radius
+        parts = ([f"ε*_T = {fmt_num(b.eps_star_T, 4)}"] if b.eps_star_T is not None else []) + (
+            [f"per-subsystem envelopes {fmt_num(env, 4)} (network radius)"] if env is not None else [])
+        console.print(f"  sure distance ‖x − x̂‖ before the first exit (docs/derivations.md §18): {', '.join(parts)}; "
+                      f"the smaller, {fmt_num(b.sure_radius, 4)}, holds surely; {tail}")
     console.print(f"  written to {written}")
 
 
