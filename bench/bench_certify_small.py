@@ -8,7 +8,8 @@ Cases (targets on an idle 2-core machine):
   seven          bench/specs/certify-seven.yaml (7 subsystems, 10 states), --method joint; auto beside it <= 20 s
 CPU time is time.process_time() of this process (the SDPs run in it); the load average is printed with
 each row, since wall times on a shared machine mean little without it. The minimum over ``--repeat`` runs
-is printed (bound and solves are the same in every run: the search is deterministic).
+is printed (bound and solves are the same in every run: the search is deterministic). ``raw bound`` is the
+Eq_25 value before it is clipped to [0, 1] (what the search minimises; the six rooms' bound is clipped).
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def main() -> None:
     args = ap.parse_args()
     print(f"cfabs {cfabs.__version__}, {os.cpu_count()} cores, load average {os.getloadavg()[0]:.2f}")
     print(f"{'case':14s} {'method':7s} {'wall s':>7s} {'cpu s':>7s} {'load':>5s} {'solves':>7s} {'bound':>10s} "
-          f"{'target':>7s}  status")
+          f"{'raw bound':>10s} {'target':>7s}  status")
     with tempfile.TemporaryDirectory() as d:
         for name, path, method, target in CASES:
             if args.only and name not in args.only:
@@ -72,7 +73,7 @@ def main() -> None:
                 walls.append(time.perf_counter() - t0)
                 cpus.append(time.process_time() - c0)
             b = res.bound
-            bound = f"{b.bound:10.6f}" if b is not None else f"{'-':>10s}"
+            bound = f"{b.bound:10.6f} {b.raw_bound:10.6f}" if b is not None else f"{'-':>10s} {'-':>10s}"
             tgt = "-" if target is None else f"<={target:g}"
             print(f"{name:14s} {method:7s} {min(walls):7.2f} {min(cpus):7.2f} {load:5.2f} {res.solves:7d} {bound} "
                   f"{tgt:>7s}  {res.status}", flush=True)

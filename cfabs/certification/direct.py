@@ -406,6 +406,7 @@ class DirectProblem:
         self._settings = clarabel.DefaultSettings()  # Clarabel's defaults, as cvxpy calls it
         self._settings.verbose = False
         self.status: str | None = None
+        self.value: float | None = None  # the optimal value of the last solve (as cvxpy's problem.value)
 
     def data(self) -> tuple[sp.csc_matrix, np.ndarray, np.ndarray]:
         """A(θ), b(θ), q(θ) at the current scalars (A shares its pattern with every call; its values are new)."""
@@ -423,9 +424,10 @@ class DirectProblem:
             return self.status
         self.status = STATUS.get(str(sol.status), "solver_error")
         self._values = {}
+        self.value = None
         if self.status in ("optimal", "optimal_inaccurate"):
             x = np.asarray(sol.x, dtype=float)
-            self._x_value = x
+            self.value = float(q @ x)
             for k, vs in enumerate(self._vars):
                 self._values[k] = {nm: _value(x, v) for nm, v in vs.items() if v is not None}
             if self.s is not None and self._s_var is not None:

@@ -48,13 +48,26 @@ JOINT_FALLBACK_MAX_STATES = 40
 JOINT_FALLBACK_MAX_CLASSES = 16
 #: the fallback's budget: at most this many SDP solves per M (deterministic, unlike a time limit). The search stops
 #: there with its best verified result: certificates found early hold, later solves only tighten the bound. A
-#: 7-subsystem network (10 states, 7 classes) on the 2-core development machine: certified after the first
-#: solve; 1500 solves take 110 s and reach 0.167, the full joint search 3304 solves, 228 s and 0.144
+#: 7-subsystem network (10 states, 7 classes; bench/specs/certify-seven.yaml) on the shared 2-core development
+#: machine, load 5-6: certified after the first solve; 1500 solves take 15 s CPU (24 s wall) and reach 0.162, the
+#: full joint search 2095 solves, 20 s CPU and 0.143 (issue 25; before it, with cvxpy rebuilding every SDP,
+#: 1500 solves took 110 s and reached 0.167, the joint search 3304 solves and 0.144)
 JOINT_FALLBACK_SOLVES = 1500
 
 KAPPA_GRID = (0.999, 0.995, 0.99, 0.97, 0.9, 0.8, 0.6)
 PI_GRID = (0.01, 0.1, 0.5, 1.0, 2.0, 4.0)
 THETA_GRID = (0.1, 0.5, 0.9)
+#: the inner coordinate search (:meth:`_Search.inner`): its first GLOBAL_ROUNDS rounds try, per π_i, PI_GRID and
+#: the current value times PI_STEPS (per θ: THETA_GRID and the current value times THETA_STEPS); later rounds,
+#: which start where the first one moved every coordinate, only the current value times PI_STEPS_LATER
+#: (THETA_STEPS): 4 instead of about 12 SDP solves per π_i. Issue 25, bench/bench_certify_small.py, against
+#: GLOBAL_ROUNDS = 3 (every round wide, as before): the 7-subsystem network 3304 -> 2095 solves, bound
+#: 0.143822 -> 0.143476; the 2-D integrator chain (861 -> 765) and the six rooms (1970 -> 1336) end at the
+#: same bounds
+GLOBAL_ROUNDS = 1
+PI_STEPS = (0.5, 0.8, 0.95, 1.05, 1.25, 2.0)
+PI_STEPS_LATER = (0.8, 0.95, 1.05, 1.25)
+THETA_STEPS = (0.8, 0.9, 1.1, 1.25)
 #: the branch-1 edge of Eq_25 is approached up to this factor (κ = ψ/α(ε) · EDGE_SLACK²), so that rounding
 #: κ̂ up to 6 digits keeps branch 1
 EDGE_SLACK = 1.0005
@@ -409,12 +422,15 @@ class _Search:
             else:
                 return math.inf, None, state
         coords: list[int | None] = list(self.free) + ([None] if self.need_beta else [])
-        for _ in range(self.rounds):
+        for rnd in range(self.rounds):
             improved = False
             for k in coords:
                 cur = state["theta"] if k is None else state["pi"][k]
-                grid = (sorted(set(THETA_GRID) | {min(0.99, cur * f) for f in (0.8, 0.9, 1.1, 1.25)}) if k is None
-                        else sorted(set(PI_GRID) | {cur * f for f in (0.5, 0.8, 0.95, 1.05, 1.25, 2.0)}))
+                wide = rnd < GLOBAL_ROUNDS
+                grid = (sorted(({*THETA_GRID} if wide else set()) | {min(0.99, cur * f) for f in THETA_STEPS})
+                        if k is None else
+                        sorted({*PI_GRID, *(cur * f for f in PI_STEPS)} if wide else
+                               {cur * f for f in PI_STEPS_LATER}))
                 for v in grid:
                     st = {"kappa": kh, "pi": list(state["pi"]), "theta": state["theta"]}
                     if k is None:
