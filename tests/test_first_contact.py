@@ -251,3 +251,32 @@ def test_certify_vacuity_hint_names_the_certified_file_and_the_eps_trade_off(six
     assert f"cfabs bound {out}" in text and f"cfabs bound {src} " not in text
     assert "or increase ε" not in text
     assert "shrinks by ε" in text
+
+
+UNBOUNDED = """\
+version: 1
+name: unb
+M: 1
+horizon: 5
+epsilon: 0.5
+initial_state: 0.0
+subsystems:
+  - name: x1
+    A: [[0.5]]
+    R: [[0.05]]
+    sets:
+      state: [[-1.0, 1.0], [-.inf, .inf]]
+    grid:
+      state: 0.05
+"""
+
+
+def test_an_unbounded_state_axis_is_refused_with_how_to_write_it(tmp_path, runner):
+    """Issue 25: say how to write a free axis (a box wide enough, with the exit mass it costs)."""
+    p = tmp_path / "unb.yaml"
+    p.write_text(UNBOUNDED)
+    res = invoke(runner, "check", p)
+    assert res.exit_code == 2
+    out = " ".join(res.output.split())
+    assert "unb.yaml:12:14: subsystems[0].sets.state: dimension 1: bounds must be finite" in out
+    assert "write a box wide enough" in out and "exit mass that box costs" in out and "[-inf, inf]" in out

@@ -158,6 +158,8 @@ def lowering_notes(r: SynthesisResult) -> list[str]:
             continue
         raw = float(g.value[0, s.initial_cell])
         corr = raw - s.initial_value
+        if raw < 1.0 and r.infinite is None:
+            continue  # a finite-horizon probability below 1: δ needs no explanation
         label = m if len(g.members) == 1 else f"{m} (and its class)"
         steps = f"T = {r.horizon}" + (" interval-iteration steps" if r.infinite is not None else "")
         parts = []

@@ -69,10 +69,23 @@ class Sets(_Model):
     internal: FloatArray | None = Field(
         default=None, description="Declared internal-input set W_i (optional); it must contain (G)_i ∏X_j.")
 
-    @field_validator("state", "input", "internal", mode="before")
+    @field_validator("input", "internal", mode="before")
     @classmethod
     def _boxes(cls, v: Any) -> FloatArray | None:
         return None if v is None else parse_box(v)
+
+    @field_validator("state", mode="before")
+    @classmethod
+    def _state(cls, v: Any) -> FloatArray:
+        try:
+            return parse_box(v)
+        except ValueError as exc:
+            if "must be finite" not in str(exc):
+                raise
+            raise ValueError(f"{exc}: a finite abstraction needs a bounded state set. For a free axis write a box wide "
+                             "enough for it (e.g. its equilibrium ± 5 stationary standard deviations); `cfabs bound "
+                             "--mdps` then reports the exit mass that box costs, and a safe set (`synthesize --safe`) "
+                             "may still leave the axis unbounded with [-inf, inf]") from None
 
 
 class InputPoints(_Model):
