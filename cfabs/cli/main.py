@@ -84,7 +84,7 @@ COMMANDS: dict[str, LazyCommand] = {
                          "abstraction (Theorem 3.2, eq. (3.4))."),
     "simulate": LazyCommand("simulate", "Run the concrete network beside its abstraction, coupled as in the "
                             "proofs, and test the eq. (3.4) bound."),
-    "synthesize": LazyCommand("synthesize", "Safety controllers per subsystem by max-min dynamic programming "
+    "synthesize": LazyCommand("synthesize", "Controllers per subsystem by max-min dynamic programming "
                               "on its MDP (docs/method.md, convention 9)."),
     "export": LazyCommand("export", "Export the controller for a deployment without cfabs: a JSON lookup table "
                           "or a C header (docs/controller.md)."),
