@@ -2,8 +2,9 @@
 
 For fixed scalars (a common κ̂, π_i per class, μ̄ = θ(1 − κ̂)) and gains K_i, the local LMIs
 (``Eq_888a``/``Eq_88a``), ``Con_1a`` and the epigraphs of λmax(M̃_i), σmax(C)² and λmax(X̄_i^{11})
-form an SDP (:mod:`cfabs.certification.sdp`, cvxpy + Clarabel) whose objective is the branch-2 form of
-``Eq_25``; outside, a coordinate search over the scalars, the gains (0, LQR, an SDP variable or a
+form an SDP (:mod:`cfabs.certification.sdp`; assembled once and handed to Clarabel directly on networks of
+at most DIRECT_MAX_STATES states, :mod:`cfabs.certification.direct`, else cvxpy + Clarabel) whose objective is
+the branch-2 form of ``Eq_25``; outside, a coordinate search over the scalars, the gains (0, LQR, an SDP variable or a
 pattern search, :mod:`cfabs.certification.gain`) and the scale, then κ̂ moved to the branch-1 edge of
 ``Eq_25``. Large networks use the decomposed method (:mod:`cfabs.certification.decomposed`). Every
 candidate is re-checked by :func:`cfabs.conditions.check.check` and its bound recomputed; the best *verified*
