@@ -11,6 +11,7 @@ W̃_i by construction).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
@@ -111,13 +112,19 @@ class CheckReport:
     quantization: Quantization
     problems: list[str] = field(default_factory=list)
     exact: ExactReport | None = None  # with check(..., exact=True): the exact rational decisions
-    hints: list[GridHint] = field(default_factory=list)  # grid pitfalls (no zero input, x0 off centre): no verdict
 
     def exact_outcome(self, i: int | None) -> ExactOutcome | None:
         """Exact outcome of subsystem i's local LMI (``None``: of ``Con_1a``), when computed."""
         if self.exact is None:
             return None
         return self.exact.network if i is None else self.exact.local[i]
+
+    @functools.cached_property
+    def hints(self) -> list[GridHint]:
+        """Grid pitfalls (no zero input, the initial state off its cell centre; :mod:`.pitfalls`): advice, no verdict.
+
+        Computed on first use, not by :func:`check` (certify checks every candidate)."""
+        return grid_hints(self.spec, self.lifted)
 
     @property
     def passed(self) -> bool:
@@ -230,8 +237,7 @@ def check(spec: Spec, *, tol: float = DEFAULT_TOL, M: int | None = None,
     if needed and spec.mu_bar is None:
         problems.append("network.mu_bar is required because some internal grid has beta > 0 (eq. (4.6))")
     report = CheckReport(spec=spec, lifted=net, subsystems=results, compositional_lmi=comp, mu=mu, mu_bar=mu_bar,
-                         well_posed=well_posed(net, problems), quantization=quantization, problems=problems,
-                         hints=grid_hints(spec, net))
+                         well_posed=well_posed(net, problems), quantization=quantization, problems=problems)
     if not exact:
         return report
     from .exact import exact_check
