@@ -280,3 +280,58 @@ def test_an_unbounded_state_axis_is_refused_with_how_to_write_it(tmp_path, runne
     out = " ".join(res.output.split())
     assert "unb.yaml:12:14: subsystems[0].sets.state: dimension 1: bounds must be finite" in out
     assert "write a box wide enough" in out and "exit mass that box costs" in out and "[-inf, inf]" in out
+
+
+UNSTABLE_ROOM = """\
+version: 1
+name: unst
+M: 1
+horizon: 5
+epsilon: 0.5
+initial_state: 0.0
+subsystems:
+  - name: room1
+    A: 1.05
+    D: 0.05
+    R: 0.05
+    sets: {state: [[-1.0, 1.0]]}
+    grid: {state: 0.05, internal: exact}
+  - name: room2
+    A: 0.6
+    D: 0.05
+    R: 0.05
+    sets: {state: [[-1.0, 1.0]]}
+    grid: {state: 0.05, internal: exact}
+coupling:
+  G: [[0, 1], [1, 0]]
+"""
+
+
+def test_certify_does_not_send_an_uncontrolled_unstable_room_to_m_auto(tmp_path, runner):
+    """Issue 24 item 7: (Φ^M)_11 = 1.05^M + O(0.05²) stays above 1 for every M ≤ 10 (checked here by hand), so
+    'try M: auto' would send the user through ten failing searches."""
+    Phi = np.array([[1.05, 0.05], [0.05, 0.6]])
+    assert all(abs(np.linalg.matrix_power(Phi, m)[0, 0]) >= 1 for m in range(1, 11))
+    p = tmp_path / "unst.yaml"
+    p.write_text(UNSTABLE_ROOM)
+    res = invoke(runner, "certify", p, "--out", tmp_path / "c.yaml")
+    assert res.exit_code == 1
+    out = " ".join(res.output.split())
+    assert "room1: Ã = 1.05 is not Schur" in out and "no M ≤ 10 helps" in out and "try M: auto" not in out
+
+
+def test_certify_names_the_m_that_makes_a_room_stabilisable(tmp_path, runner):
+    """Case study 1 at M = 1: s1, s2 are unstable alone; the coupling damps them over M = 2 steps (the paper)."""
+    data = yaml.safe_load((ROOT / "specs" / "case1-unstabilizable.yaml").read_text())
+    for s in data["subsystems"]:
+        s.pop("certificate", None)
+    data.pop("network", None)
+    data["M"] = 1
+    p = tmp_path / "c1.yaml"
+    p.write_text(yaml.safe_dump(data, sort_keys=False))
+    net = lift(load_spec(p), M=1)
+    Phi2 = np.linalg.matrix_power(net.Phi, 2)  # independent: the dense Φ² of the whole network
+    assert abs(Phi2[0, 0]) < 1 <= abs(net.subsystems[0].A[0, 0])  # M = 1 keeps A_1 (convention 2); M = 2: (Φ²)_11
+    res = invoke(runner, "certify", p, "--out", tmp_path / "c.yaml")
+    assert res.exit_code == 1
+    assert "M = 2 makes it stabilisable" in " ".join(res.output.split())

@@ -130,6 +130,30 @@ def stabilisability_problem(a: AuxSubsystem) -> str:
     return ""
 
 
+def lifted_diagonal_block(net: LiftedNetwork, a: AuxSubsystem, M: int) -> np.ndarray:
+    """Ã_i at lifting M > 1: the diagonal block (Φ^M)_ii of the one-step network matrix (Lemma 1, docs/method.md
+    convention 2), from Φ's columns of subsystem i only (M products with an n × n_i block, not Φ^M)."""
+    lo = int(net.state_offsets[a.index])
+    cols = net.Phi_net[:, lo:lo + a.n]
+    Y = cols.toarray() if hasattr(cols, "toarray") else np.asarray(cols, dtype=float)
+    for _ in range(M - 1):
+        Y = np.asarray(net.Phi_net @ Y)
+    return np.asarray(Y[lo:lo + a.n], dtype=float)
+
+
+def _lifting_hint(net: LiftedNetwork, a: AuxSubsystem, M: int, spec: Spec) -> str:
+    """Whether another M (1..max_M) makes (Ã_i, B_i) stabilisable: the coupling can damp a mode over M steps
+    (Lemma 1), but not always — then say so instead of sending the user through every M."""
+    if a.nonlinear is not None or spec.M == "auto":
+        return ""
+    for m in range(1, spec.model.max_M + 1):
+        A_m = np.asarray(spec.subsystems[a.index].A, dtype=float) if m == 1 else lifted_diagonal_block(net, a, m)
+        if m != M and not stabilisability_problem(dataclasses.replace(a, A=A_m)):
+            return f"; M = {m} makes it stabilisable (the coupling damps the mode over {m} steps): set M: {m} or M: auto"
+    return (f"; no M ≤ {spec.model.max_M} helps (the lifted Ã_i keeps |λ| ≥ 1 at every M, so M: auto would fail at "
+            "each): give the subsystem an input that reaches this mode, or change its dynamics")
+
+
 # ---------------------------------------------------------------------------
 # the search
 
@@ -190,10 +214,10 @@ def _certify_M(spec: Spec, M: int, eps: float, horizon: int, *, tol: float, keep
     classes = _classes(net, q, b, keep=keep)
     fixed = {k: c.aux.certificate for k, c in enumerate(classes) if keep and c.aux.certificate is not None}
     free = [k for k in range(len(classes)) if k not in fixed]
-    messages = [m for m in (stabilisability_problem(classes[k].aux) for k in free) if m]
-    if messages:
-        hint = "; try M: auto" if spec.M != "auto" else ""
-        return CertifyResult("infeasible", M, messages=[f"M = {M}: {m}{hint}" for m in messages])
+    problems = [(classes[k].aux, m) for k in free if (m := stabilisability_problem(classes[k].aux))]
+    if problems:
+        return CertifyResult("infeasible", M, messages=[f"M = {M}: {m}{_lifting_hint(net, a, M, spec)}"
+                                                        for a, m in problems])
     gain_sets = [[fixed[k].K if k in fixed and fixed[k].K is not None else np.zeros((c.aux.m, c.aux.n))
                   for k, c in enumerate(classes)]]
     # K ≠ 0 makes the concrete input K(x − x̂) + ν̂ continuous: only for box input sets, not finite ones
