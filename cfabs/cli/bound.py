@@ -124,7 +124,11 @@ def _bytes(n: float) -> str:
 
 
 def _closeness(bound: float) -> str:
-    return "vacuous: no guarantee (see the note below)" if bound >= 1 else f"P(close) ≥ {100 * (1 - bound):.3f}%"
+    if bound >= 1:
+        return "vacuous: no guarantee (see the note below)"
+    if 0 < bound < 5e-6:  # 3 decimals of a percentage would print 100.000%
+        return f"P(close) ≥ 1 − {fmt_num(bound, 3)}"
+    return f"P(close) ≥ {100 * (1 - bound):.3f}%"
 
 
 def render(b: BoundReport) -> None:

@@ -59,7 +59,7 @@ def width_with_centre(point: float, lo: float, hi: float, count: int) -> float |
     """A width (hi − lo)/n, count/2 ≤ n ≤ 2·count (count ± SEARCH when that is wider), whose grid has a centre at ``point``: the one with the fewest
     significant digits, then the n nearest ``count``; None when there is none."""
     span = hi - lo
-    low, high = max(1, count // 2), 2 * count + 1
+    low, high = max(2 if count >= 2 else 1, count // 2), 2 * count + 1  # never one cell where there were more
     if high - low > 2 * SEARCH:  # fine grids: the counts nearest the given one
         low, high = max(1, count - SEARCH), count + SEARCH
     fits = [n for n in range(low, high + 1) if centre_offset(point, lo, span / n) <= ON_CENTRE]
@@ -73,7 +73,7 @@ def box_with_centre(point: float, lo: float, hi: float, width: float, *, inside:
     (``inside``, for an input set that must not grow) or out (a state set); None if the point is not centred then."""
     shift = -0.5 * width if inside else 0.5 * width
     new = (lo - shift, hi + shift)
-    if new[1] - new[0] < width or centre_offset(point, new[0], width) > ON_CENTRE:
+    if new[1] - new[0] < (2 - 1e-9) * width or centre_offset(point, new[0], width) > ON_CENTRE:  # ≥ 2 cells
         return None
     return new
 
