@@ -335,3 +335,24 @@ def test_certify_names_the_m_that_makes_a_room_stabilisable(tmp_path, runner):
     res = invoke(runner, "certify", p, "--out", tmp_path / "c.yaml")
     assert res.exit_code == 1
     assert "M = 2 makes it stabilisable" in " ".join(res.output.split())
+
+
+def test_simulate_names_the_disturbance_sequence_it_plays(tmp_path, runner):
+    """Issue 24 item 9: with a disturbance, simulate says which sequence the runs play."""
+    single = (ROOT / "specs" / "single-system.yaml").read_text()
+    spec = tmp_path / "d.yaml"
+    spec.write_text(single.replace("    R: [[0.05", "    disturbance: {gain: [[1.0], [1.0]], set: [[-0.05, 0.05]], "
+                                                    "grid: 0.05}\n    R: [[0.05"))
+    res = invoke(runner, "simulate", spec, "--runs", "200")
+    out = " ".join(res.output.split())
+    assert "disturbance d(k) of" in out and "uniformly from its disturbance set" in out, out
+    plain = invoke(runner, "simulate", ROOT / "specs" / "single-system.yaml", "--runs", "200")
+    assert "disturbance d(k)" not in plain.output
+
+
+def test_bound_names_eps_and_the_network_rate(runner):
+    """Issue 24 item 2: ε is one norm over every subsystem's state; κ is the network's rate, not a κ̂."""
+    res = invoke(runner, "bound", ROOT / "specs" / "traffic-ring-50.yaml")
+    out = " ".join(res.output.split())
+    assert "(‖x − x̂‖ over all 50 subsystems' states together)" in out
+    assert "κ (network rate, (1 − μ̄)·min_i κ_i)" in out and "κ̂ (network" not in out
