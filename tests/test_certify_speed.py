@@ -209,8 +209,10 @@ def test_direct_search_equals_the_cvxpy_search(monkeypatch: pytest.MonkeyPatch) 
 
 def test_local_later_rounds_solve_less_and_bound_no_worse(monkeypatch: pytest.MonkeyPatch) -> None:
     """bench/specs/certify-integrator-2d.yaml (the ARCH-COMP 2-D integrator chain, LQR gain search):
-    GLOBAL_ROUNDS = 1 against every round wide (3, the search before issue 25)."""
+    GLOBAL_ROUNDS = 1 against every round wide (3, the search before issue 25). Its one coordinate is below
+    WIDE_MAX_COORDS, where every round stays wide by default, so the local rounds are forced here."""
     spec = cfabs.load_spec(ROOT / "bench" / "specs" / "certify-integrator-2d.yaml")
+    monkeypatch.setattr(search, "WIDE_MAX_COORDS", 0)
     new = certify(spec)
     monkeypatch.setattr(search, "GLOBAL_ROUNDS", 3)
     wide = certify(spec)

@@ -66,6 +66,9 @@ THETA_GRID = (0.1, 0.5, 0.9)
 #: 0.143822 -> 0.143476; the 2-D integrator chain (861 -> 765) and the six rooms (1970 -> 1336) end at the
 #: same bounds
 GLOBAL_ROUNDS = 1
+#: ... except with at most this many coordinates, where every round stays wide (cheap, and the local rounds can
+#: end elsewhere: case study 1, 4 π_i and θ, 0.00717 wide against 0.00720 local)
+WIDE_MAX_COORDS = 5
 PI_STEPS = (0.5, 0.8, 0.95, 1.05, 1.25, 2.0)
 PI_STEPS_LATER = (0.8, 0.95, 1.05, 1.25)
 THETA_STEPS = (0.8, 0.9, 1.1, 1.25)
@@ -434,7 +437,8 @@ class _Search:
         return {"kappa": kh, "pi": pis, "theta": 0.5}
 
     def inner(self, kh: float, pis: list[float], theta: float) -> tuple[float, CertifyResult | None, dict[str, Any]]:
-        """Coordinate search over the free π_i (and θ) for a fixed κ̂."""
+        """Coordinate search over the free π_i (and θ) for a fixed κ̂ (every round wide for at most
+        WIDE_MAX_COORDS coordinates, else the first GLOBAL_ROUNDS)."""
         state: dict[str, Any] = {"kappa": kh, "pi": list(pis), "theta": theta}
         val, res = self.score(state)
         if math.isinf(val):  # infeasible start: shrink every π towards the feasible side
@@ -447,11 +451,12 @@ class _Search:
             else:
                 return math.inf, None, state
         coords: list[int | None] = list(self.free) + ([None] if self.need_beta else [])
+        wide_rounds = self.rounds if len(coords) <= WIDE_MAX_COORDS else GLOBAL_ROUNDS
         for rnd in range(self.rounds):
             improved = False
             for k in coords:
                 cur = state["theta"] if k is None else state["pi"][k]
-                wide = rnd < GLOBAL_ROUNDS
+                wide = rnd < wide_rounds
                 grid = (sorted(({*THETA_GRID} if wide else set()) | {min(0.99, cur * f) for f in THETA_STEPS})
                         if k is None else
                         sorted({*PI_GRID, *(cur * f for f in PI_STEPS)} if wide else
