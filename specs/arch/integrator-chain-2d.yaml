@@ -18,9 +18,9 @@
 #     points. Mass leaving X goes to the sink, which every property here counts as failure, as the
 #     benchmark does (leaving the safe set is failure): no probability is lost by the box.
 #   * Input grid: IMPaCT's 5 values {-1, -0.5, 0, 0.5, 1} (cells of 0.5 on [-1.25, 1.25]).
-#   * The property cfabs synthesises: reach [-8, 8]^2 by k <= 5 avoiding the outside of [-10, 10]^2
-#     (IMPaCT's IC_reach); SReachTools and the Julia package ask "x(5) in target" (terminal time),
-#     see docs/arch-comp.md.
+#   * Properties run (bench/bench_arch.py): reach [-8, 8]^2 by k <= 5 staying in [-10, 10]^2
+#     (IMPaCT IC_reach), x(5) in [-8, 8]^2 safe before (terminal-reach-avoid: SReachTools, Julia) and
+#     safety in [-10, 10]^2 for 5 steps (IMPaCT IC_safe); see docs/arch-comp.md.
 #   * A is not Schur: no certificate is shipped (check exits 1, "missing"); `cfabs certify` looks for one
 #     with an interface gain K (bench/bench_arch.py).
 version: 1
