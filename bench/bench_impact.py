@@ -2,10 +2,11 @@
 
 Usage::
 
-    .venv/bin/python bench/bench_impact.py [--formats lattice,dense] [--cases robot,robot-1681,bas] [--workers 2]
-        [--repeat 3] [--synthesize] [--out-dir /tmp] [--isolate] [--impact DIR]
+    .venv/bin/python bench/bench_impact.py [--formats lattice,dense] [--cases robot,robot-441-u,robot-1681,robot-1681-u,bas]
+        [--workers 2] [--repeat 3] [--synthesize] [--out-dir /tmp] [--isolate] [--impact DIR] [--impact-timeout S]
 
-``robot-1681-u`` is the same grid without the disturbance (specs/arch/patrol-robot-2d.yaml, IMPaCT's
+``robot-441-u`` is the 441-state robot without the disturbance and without the avoid set
+(bench/specs/impact-robot-2d-441-u.yaml, IMPaCT's ex_2Drobot-R-U). ``robot-1681-u`` is the 1681-state grid without the disturbance (specs/arch/patrol-robot-2d.yaml, IMPaCT's
 ex_2Drobot-RA-U and ARCH-COMP25 PR_minimal). ``robot-1681`` is the robot on IMPaCT's fine grid (bench/specs/impact-robot-2d-1681.yaml: 1681 states,
 441 inputs, 11 disturbance values; lattice format only, the dense file would be 110 GB). ``--isolate`` runs
 every (case, format) in its own process and adds its wall and CPU seconds and peak RSS (``os.wait4``; the
@@ -41,6 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 CASES: dict[str, dict[str, Any]] = {
     "robot": {"spec": "impact-robot-2d.yaml", "reach": "[[5, 8], [5, 8]]", "avoid": ["[[-1.5, 1.5], [-1.5, 1.5]]"],
               "task": "reach-avoid, 10 steps"},
+    "robot-441-u": {"spec": "../bench/specs/impact-robot-2d-441-u.yaml", "reach": "[[5, 8], [5, 8]]",
+                    "avoid": [], "task": "reach (no avoid set, as IMPaCT's R-U), 10 steps, no disturbance",
+                    "formats": ["lattice"]},
     "robot-1681": {"spec": "../bench/specs/impact-robot-2d-1681.yaml", "reach": "[[5, 8], [5, 8]]",
                    "avoid": ["[[-1.5, 1.5], [-1.5, 1.5]]"], "task": "reach-avoid, 10 steps", "formats": ["lattice"]},
     "robot-1681-u": {"spec": "arch/patrol-robot-2d.yaml", "reach": "[[5, 8], [5, 8]]",
