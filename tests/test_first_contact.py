@@ -356,3 +356,14 @@ def test_bound_names_eps_and_the_network_rate(runner):
     out = " ".join(res.output.split())
     assert "(‖x − x̂‖ over all 50 subsystems' states together)" in out
     assert "κ (network rate, (1 − μ̄)·min_i κ_i)" in out and "κ̂ (network" not in out
+
+
+def test_synthesize_says_an_unbounded_safe_box_constrains_nothing(tmp_path, runner):
+    """A safe set ℝⁿ gives a sound but meaningless 'guarantee' (the probability of staying on the grid): say so."""
+    spec = ROOT / "specs" / "building-6.yaml"
+    assert invoke(runner, "abstract", spec, "--out", tmp_path / "m").exit_code == 0
+    res = invoke(runner, "synthesize", spec, "--mdps", tmp_path / "m", "--safe", "[-inf,inf]", "--out", tmp_path / "p")
+    out = " ".join(res.output.split())
+    assert "the safe box of room1–room6 is unbounded on every axis: it constrains nothing" in out, out
+    res = invoke(runner, "synthesize", spec, "--mdps", tmp_path / "m", "--safe", "[-0.8,0.8]", "--out", tmp_path / "q")
+    assert "unbounded on every axis" not in res.output

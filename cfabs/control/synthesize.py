@@ -26,6 +26,7 @@ from ..guarantee.bound import BoundReport, bound
 from ..guarantee.closed_loop import internal_masks
 from ..guarantee.envelope import subsystem_envelopes
 from ..network.lift import AuxSubsystem, LiftedNetwork, lift
+from ..report.members import describe_members
 from ..spec import Spec, load_spec
 from ..store import subsystem_key
 from ..store.fit import open_mdps
@@ -299,13 +300,17 @@ def _policy_classes(lifted: LiftedNetwork, boxes: dict[str, np.ndarray], masks: 
 
 
 def _outside_note(lifted: LiftedNetwork, boxes: dict[str, np.ndarray]) -> list[str]:
+    free = [a.name for a in lifted.subsystems if not np.any(np.isfinite(boxes[a.name]))]
+    unbounded = ([f"the safe box of {describe_members(free)} is unbounded on every axis: it constrains nothing, so "
+                  "the value there is only the probability that the abstraction stays on its grid (no sink); give "
+                  "the bounds the property needs"] if free else [])
     outside = sorted({a.name for a in lifted.subsystems
                       if np.any(np.isfinite(boxes[a.name]) & ((boxes[a.name] < a.state_set[:, :1])
                                                              | (boxes[a.name] > a.state_set[:, 1:])))})
     if not outside:
-        return []
-    return [f"the safe box of {outside[:3]}{' …' if len(outside) > 3 else ''} reaches beyond the state set; "
-            "leaving the state set (the sink) counts as unsafe"]
+        return unbounded
+    return unbounded + [f"the safe box of {outside[:3]}{' …' if len(outside) > 3 else ''} reaches beyond the state "
+                        "set; leaving the state set (the sink) counts as unsafe"]
 
 
 def _solve(lifted: LiftedNetwork, ab: Mapping[str, MDP], keyed: dict[PolicyClassKey, list[AuxSubsystem]],
