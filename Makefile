@@ -65,6 +65,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_lattice_memory.py
 	$(BIN)/python bench/bench_envelope.py
 	$(BIN)/python bench/bench_certify_small.py
+	$(BIN)/python bench/bench_arch.py
 	$(BIN)/python -m pytest -q -m slow
 
 clean:
