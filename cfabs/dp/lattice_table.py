@@ -811,13 +811,22 @@ def chunk_lattices(plan: KernelPlan, lattices: Lattices | None, xs: int, xe: int
                    keep_x: bool = False) -> tuple[list[Any], list[Any]]:
     """Stacked (C, S) per axis for x̂ in ``xs:xe``: per-x̂ rows for x_outer axes, else the shared rows.
 
-    ``shared``: a cache of the lattices computed from the plan, filled on first use: the shared ones, and with
-    ``keep_x`` those of every x̂ (computed once for the whole programme instead of at each step).
+    ``shared``: a cache of the lattices, computed from the plan or read from ``lattices``, filled on first use: the
+    shared ones, and with ``keep_x`` those of every x̂ (computed or read once for the whole programme instead of
+    at each step and chunk).
     """
     Cs, Ss = [], []
     for d, a in enumerate(plan.axes):
         pair = None if lattices is None else lattices[d]
-        if pair is not None:
+        if pair is not None and shared is not None and (keep_x or not a.x_outer):
+            if d not in shared:  # the stored rows, read once for the programme (the budget counted them: keep_x)
+                n = plan.shape[0] if a.x_outer else 1
+                shared[d] = _rows_of(pair[0], 0, n), _rows_of(pair[1], 0, n)
+            C, S = shared[d]
+            if a.x_outer:
+                R = C.shape[0] // plan.shape[0]
+                C, S = C[xs * R:xe * R], S[xs * R:xe * R]
+        elif pair is not None:
             r0, r1 = (xs, xe) if a.x_outer else (0, 1)
             C, S = _rows_of(pair[0], r0, r1), _rows_of(pair[1], r0, r1)
         elif shared is not None and (keep_x or not a.x_outer):
