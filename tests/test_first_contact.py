@@ -367,3 +367,16 @@ def test_synthesize_says_an_unbounded_safe_box_constrains_nothing(tmp_path, runn
     assert "the safe box of room1–room6 is unbounded on every axis: it constrains nothing" in out, out
     res = invoke(runner, "synthesize", spec, "--mdps", tmp_path / "m", "--safe", "[-0.8,0.8]", "--out", tmp_path / "q")
     assert "unbounded on every axis" not in res.output
+
+
+def test_check_prints_no_float_noise_for_a_zero_margin(runner):
+    """The traffic ring's printed certificate has local margin 0 exactly (docs/benchmarks.md); in floats it is
+    ~5.6e-17, which the table shows as ≈ 0 (and --json keeps)."""
+    res = invoke(runner, "check", ROOT / "specs" / "traffic-ring-50.yaml")
+    assert res.exit_code == 0
+    assert "≈ 0" in res.output and "e-17" not in res.output and "e-16" not in res.output
+    js = invoke(runner, "check", ROOT / "specs" / "traffic-ring-50.yaml", "--json")
+    import json
+
+    margin = json.loads(js.output)["subsystems"][0]["local_lmi"]["margin"]
+    assert abs(margin) < 1e-12

@@ -11,6 +11,7 @@ from rich.console import Console
 
 from ..conditions.check import CheckReport, SubsystemCheck, check, unchosen_m
 from ..conditions.lmi import DEFAULT_TOL
+from ..conditions.lmi import Outcome as LmiOutcome
 from ..conditions.pitfalls import grouped
 from ..errors import SpecError
 from ..network.grid import Quantization
@@ -115,7 +116,7 @@ def render(report: CheckReport, console: Console) -> None:
         a = s.aux
         label = names[0] if len(names) == 1 else f"{describe_members(names)} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
-        margin = fmt_num(s.local_lmi.margin, 3) if s.local_lmi is not None else (s.problem or "no certificate")
+        margin = _margin(s.local_lmi) if s.local_lmi is not None else (s.problem or "no certificate")
         cells = [label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
                  styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient)]
         if report.exact is not None:
@@ -129,6 +130,9 @@ def render(report: CheckReport, console: Console) -> None:
                                                             "(κ̂_i: the certificate's LMI factor; eq. (3.2))",
                                                      "ψ_i/q²": "ψ_i per squared quantization error"},
               narrow_hint="`cfabs lift` shows them")
+    if any(row[columns.index(("margin", "right", 0))] == "≈ 0" for row in rows):
+        emit(console, "  margin ≈ 0: |margin| < 1e-12, below the tolerance: floating point cannot tell it from 0 (--json "
+                      "has the float; `--exact` decides it in rational arithmetic)")
     comp = report.compositional_lmi
     comp_status = comp.status if comp is not None else "missing"
     emit(console, f"  compositional LMI (eq. (4.8)): {styled(comp_status)}"
@@ -159,6 +163,12 @@ def render(report: CheckReport, console: Console) -> None:
     emit(console, f"  verdict: {styled(report.verdict)}"
                   + ("" if report.passed or all(s.aux.certificate is not None for s in report.subsystems)
                      else " — run `cfabs certify` to find the missing certificates"))
+
+
+def _margin(o: LmiOutcome) -> str:
+    """The margin, or ``≈ 0`` where floating point cannot tell it from 0 (|margin| < 1e-12 and within the
+    tolerance): no float noise such as 5.55e-17 in the table."""
+    return "≈ 0" if abs(o.margin) <= abs(o.threshold) and abs(o.margin) < 1e-12 else fmt_num(o.margin, 3)
 
 
 def _grouped(report: CheckReport) -> list[tuple[list[str], SubsystemCheck]]:
