@@ -29,7 +29,7 @@ from ..errors import InternalError
 from ..network.lift import LiftedNetwork
 from ..spec import Certificate
 from .decompose import _svec, _svec_index
-from .sdp import MARGIN, _Class, _effective_A, _is_normal, recover_gain
+from .sdp import MARGIN, _Class, _effective_A, _is_normal, class_certificate
 
 #: networks of at most this many states (Σ n_i) use :class:`DirectProblem`; its dense stacks hold
 #: (1 + #variables) · n_tot² numbers for Con_1a. Larger ones keep the cvxpy problem (same SDP).
@@ -438,19 +438,10 @@ class DirectProblem:
 
     def certificates(self) -> list[Certificate]:
         """The certificates of the last solve (as ``_Problem.certificates``)."""
-        out = []
-        for k, c in enumerate(self.classes):
-            if k in self.fixed:
-                out.append(self.fixed[k])
-                continue
-            v = self._values[k]
-            scale = 1.0 / float(v["tau"][0, 0]) if "tau" in v else 1.0
-            Mt = v["Mt"]
-            K = self.gains[k] if "N" not in v else recover_gain(Mt, v["N"], _effective_A(c.aux), c.aux.B)
-            out.append(Certificate(Mtilde=Mt * scale, K=K if c.aux.m else None,
-                                   kappa_hat=float(self.kappa_hat.value), pi=float(self.one_plus_pi[k].value) - 1.0,
-                                   X11=v["X11"] * scale, X12=v["X12"] * scale, X22=v["X22"] * scale))
-        return out
+        return [self.fixed[k] if k in self.fixed else
+                class_certificate(c, self._values[k], self.gains[k], float(self.kappa_hat.value),
+                                  float(self.one_plus_pi[k].value) - 1.0)
+                for k, c in enumerate(self.classes)]
 
 
 def _need(v: _Var | None) -> _Var:

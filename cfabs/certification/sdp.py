@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -264,24 +265,32 @@ class _Problem:
             if k in self.fixed:
                 out.append(self.fixed[k])
                 continue
-            v = self.vars[k]
-            scale = 1.0 / float(v["tau"].value) if v["tau"] is not None else 1.0
-
-            def sym(X: np.ndarray) -> np.ndarray:
-                return 0.5 * (X + X.T)
-
-            K = self.gains[k] if v.get("N") is None else recover_gain(
-                sym(np.asarray(v["Mt"].value)), np.asarray(v["N"].value), _effective_A(c.aux), c.aux.B)
-            out.append(Certificate(
-                Mtilde=sym(np.asarray(v["Mt"].value)) * scale,
-                K=K if c.aux.m else None,
-                kappa_hat=float(self.kappa_hat.value),
-                pi=float(self.one_plus_pi[k].value) - 1.0,
-                X11=sym(np.asarray(v["X11"].value)) * scale,
-                X12=np.asarray(v["X12"].value) * scale,
-                X22=sym(np.asarray(v["X22"].value)) * scale,
-            ))
+            values = {nm: None if var is None else np.asarray(var.value) for nm, var in self.vars[k].items()}
+            out.append(class_certificate(c, values, self.gains[k], float(self.kappa_hat.value),
+                                         float(self.one_plus_pi[k].value) - 1.0))
         return out
+
+
+def class_certificate(c: _Class, values: Mapping[str, np.ndarray | None], gain: np.ndarray | None, kappa_hat: float,
+                      pi: float) -> Certificate:
+    """The certificate of class ``c`` from one solve's variable values (``Mt``, ``X11``, ``X12``, ``X22``, optional
+    ``tau`` and ``N``): symmetrised, divided by τ, with K recovered from N where the gain was a variable, else ``gain``.
+    Shared by the cvxpy problem and :class:`cfabs.certification.direct.DirectProblem`."""
+    def sym(X: np.ndarray) -> np.ndarray:
+        return 0.5 * (X + X.T)
+
+    def get(name: str) -> np.ndarray:
+        v = values.get(name)
+        if v is None:
+            raise InternalError(f"certify: the solve returned no value of {name}")
+        return v
+
+    tau, N = values.get("tau"), values.get("N")
+    scale = 1.0 / float(np.asarray(tau).reshape(-1)[0]) if tau is not None else 1.0
+    Mt = sym(get("Mt"))
+    K = gain if N is None else recover_gain(Mt, N, _effective_A(c.aux), c.aux.B)
+    return Certificate(Mtilde=Mt * scale, K=K if c.aux.m else None, kappa_hat=kappa_hat, pi=pi,
+                       X11=sym(get("X11")) * scale, X12=get("X12") * scale, X22=sym(get("X22")) * scale)
 
 
 def _bdiag(blocks: list[Any], shapes: list[tuple[int, int]]) -> Any:
