@@ -15,8 +15,9 @@ Derivations: ``docs/derivations.md`` §5, §5b, §5d, §6a.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
@@ -133,15 +134,16 @@ def stabilisability_problem(a: AuxSubsystem) -> str:
     return ""
 
 
-def lifted_diagonal_block(net: LiftedNetwork, a: AuxSubsystem, M: int) -> np.ndarray:
-    """Ã_i at lifting M > 1: the diagonal block (Φ^M)_ii of the one-step network matrix (Lemma 1, docs/method.md
-    convention 2), from Φ's columns of subsystem i only (M products with an n × n_i block, not Φ^M)."""
+def lifted_diagonal_blocks(net: LiftedNetwork, a: AuxSubsystem, max_M: int) -> Iterator[tuple[int, np.ndarray]]:
+    """(M, Ã_i at lifting M) for M = 2..max_M: the diagonal blocks (Φ^M)_ii of the one-step network matrix
+    (Lemma 1, docs/method.md convention 2), from one running product Φ^M[:, cols_i] of subsystem i's columns
+    (an n × n_i block per M, never Φ^M)."""
     lo = int(net.state_offsets[a.index])
     cols = net.Phi_net[:, lo:lo + a.n]
     Y = cols.toarray() if hasattr(cols, "toarray") else np.asarray(cols, dtype=float)
-    for _ in range(M - 1):
+    for m in range(2, max_M + 1):
         Y = np.asarray(net.Phi_net @ Y)
-    return np.asarray(Y[lo:lo + a.n], dtype=float)
+        yield m, np.asarray(Y[lo:lo + a.n], dtype=float)
 
 
 def _lifting_hint(net: LiftedNetwork, a: AuxSubsystem, M: int, spec: Spec) -> str:
@@ -149,8 +151,8 @@ def _lifting_hint(net: LiftedNetwork, a: AuxSubsystem, M: int, spec: Spec) -> st
     (Lemma 1), but not always — then say so instead of sending the user through every M."""
     if a.nonlinear is not None or spec.M == "auto":
         return ""
-    for m in range(1, spec.model.max_M + 1):
-        A_m = np.asarray(spec.subsystems[a.index].A, dtype=float) if m == 1 else lifted_diagonal_block(net, a, m)
+    A1 = np.asarray(spec.subsystems[a.index].A, dtype=float)  # M = 1 keeps A_i (convention 2)
+    for m, A_m in itertools.chain([(1, A1)], lifted_diagonal_blocks(net, a, spec.model.max_M)):
         if m != M and not stabilisability_problem(dataclasses.replace(a, A=A_m)):
             return f"; M = {m} makes it stabilisable (the coupling damps the mode over {m} steps): set M: {m} or M: auto"
     return (f"; no M ≤ {spec.model.max_M} helps (the lifted Ã_i keeps |λ| ≥ 1 at every M, so M: auto would fail at "

@@ -112,11 +112,13 @@ def render(report: CheckReport, console: Console) -> None:
         columns.insert(7, ("exact", "left", 0))
     index = {s.aux.name: i for i, s in enumerate(report.subsystems)}
     rows = []
+    near_zero = False  # some margin printed as ≈ 0
     for names, s in _grouped(report):
         a = s.aux
         label = names[0] if len(names) == 1 else f"{describe_members(names)} ({len(names)})"
         status = s.local_lmi.status if s.local_lmi is not None else "missing"
         margin = _margin(s.local_lmi) if s.local_lmi is not None else (s.problem or "no certificate")
+        near_zero |= margin == "≈ 0"
         cells = [label, fmt_matrix(a.A), fmt_matrix(a.D), fmt_matrix(a.noise_cov), fmt_box(a.internal_set, 4),
                  styled(status), margin, fmt_num(s.alpha), fmt_num(s.kappa), fmt_num(s.psi_coefficient)]
         if report.exact is not None:
@@ -130,7 +132,7 @@ def render(report: CheckReport, console: Console) -> None:
                                                             "(κ̂_i: the certificate's LMI factor; eq. (3.2))",
                                                      "ψ_i/q²": "ψ_i per squared quantization error"},
               narrow_hint="`cfabs lift` shows them")
-    if any(row[columns.index(("margin", "right", 0))] == "≈ 0" for row in rows):
+    if near_zero:
         emit(console, "  margin ≈ 0: |margin| < 1e-12, below the tolerance: floating point cannot tell it from 0 (--json "
                       "has the float; `--exact` decides it in rational arithmetic)")
     comp = report.compositional_lmi

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ..network.lift import AuxSubsystem, LiftedNetwork
+from ..report.members import group_rows
 from ..spec import Spec
 from ..spec.model import InputPoints, Subsystem
 
@@ -102,26 +103,26 @@ def grid_hints(spec: Spec, net: LiftedNetwork) -> list[GridHint]:
         key = (g.lo.tobytes(), g.widths.tobytes(), g.counts.tobytes(), seg.tobytes(), widths, s.input_map is None,
                None if a.input_set is None else a.input_set.tobytes())
         if key not in seen:
-            seen[key] = [(h.field, h.axis, h.message) for h in _subsystem_hints(s, a, seg)]
+            seen[key] = _subsystem_hints(s, a, seg)
         hints.extend(GridHint(a.name, f, d, m) for f, d, m in seen[key])
     return hints
 
 
-def _subsystem_hints(s: Subsystem, a: AuxSubsystem, x0: np.ndarray) -> list[GridHint]:
-    """:func:`grid_hints` of one subsystem, ``x0`` its part of the initial state."""
-    hints: list[GridHint] = []
+def _subsystem_hints(s: Subsystem, a: AuxSubsystem, x0: np.ndarray) -> list[tuple[str, int, str]]:
+    """(field, axis, message) of :func:`grid_hints` for one subsystem, ``x0`` its part of the initial state."""
+    hints: list[tuple[str, int, str]] = []
     g = a.state_grid
     for d in range(g.dim):
-        lo, w, n = float(g.lo[d]), float(g.widths[d]), int(g.counts[d])
+        lo, hi, w, n = float(g.lo[d]), float(g.hi[d]), float(g.widths[d]), int(g.counts[d])
         point = float(x0[d])
-        if not (lo <= point <= lo + n * w) or centre_offset(point, lo, w) <= ON_CENTRE:
+        if not (lo <= point <= hi) or centre_offset(point, lo, w) <= ON_CENTRE:
             continue
         cost = centre_offset(point, lo, w) * w
-        fix = width_with_centre(point, lo, lo + n * w, n)
-        outer = box_with_centre(point, lo, lo + n * w, w, inside=False)
-        ways = ([f"grid.state {_fmt(fix)} ({round(n * w / fix)} cells)"] if fix else []) + (
+        fix = width_with_centre(point, lo, hi, n)
+        outer = box_with_centre(point, lo, hi, w, inside=False)
+        ways = ([f"grid.state {_fmt(fix)} ({round((hi - lo) / fix)} cells)"] if fix else []) + (
             [f"sets.state [{_fmt(outer[0])}, {_fmt(outer[1])}] with width {_fmt(w)}"] if outer else [])
-        hints.append(GridHint(a.name, "grid.state", d, (
+        hints.append(("grid.state", d, (
             f"the initial state {_fmt(point)} (axis {d}) is {_fmt(cost)} from its cell's centre"
             f"{' (on a cell edge)' if abs(cost - w / 2) <= ON_CENTRE * w else ''}: it enters V(a, â) of eq. (3.4) and "
             "the envelope's initial error; "
@@ -139,9 +140,9 @@ def _subsystem_hints(s: Subsystem, a: AuxSubsystem, x0: np.ndarray) -> list[Grid
         inner = box_with_centre(0.0, lo, hi, w, inside=True)
         ways = ([f"grid.input {_fmt(fix)} ({round((hi - lo) / fix)} cells)"] if fix else []) + (
             [f"sets.input [{_fmt(inner[0])}, {_fmt(inner[1])}] with width {_fmt(w)}"] if inner else [])
-        centres = lo + (np.arange(n) + 0.5) * w
-        nearest = float(centres[np.argmin(np.abs(centres))])
-        hints.append(GridHint(a.name, "grid.input", d, (
+        axis = np.asarray(a.inputs, dtype=float)[:, d]  # the representative inputs cfabs uses
+        nearest = float(axis[np.argmin(np.abs(axis))])
+        hints.append(("grid.input", d, (
             f"the input grid (width {_fmt(w)} on [{_fmt(lo)}, {_fmt(hi)}], axis {d}) has no zero input: cells are "
             f"centred, the input nearest 0 is {_fmt(nearest)}; "
             + (f"{' or '.join(ways)} contains 0" if ways else "choose an input box and width with 0 at a cell centre"))))
@@ -150,11 +151,5 @@ def _subsystem_hints(s: Subsystem, a: AuxSubsystem, x0: np.ndarray) -> list[Grid
 
 def grouped(hints: Sequence[GridHint]) -> list[tuple[list[str], GridHint]]:
     """Hints with the same field, axis and message, one entry naming every subsystem they apply to."""
-    groups: dict[tuple[str, int, str], tuple[list[str], GridHint]] = {}
-    for h in hints:
-        key = (h.field, h.axis, h.message)
-        if key in groups:
-            groups[key][0].append(h.subsystem)
-        else:
-            groups[key] = ([h.subsystem], h)
-    return list(groups.values())
+    groups = group_rows([h.subsystem for h in hints], [(h.field, h.axis, h.message) for h in hints])
+    return [(names, hints[first]) for names, first in groups]
