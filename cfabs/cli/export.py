@@ -30,7 +30,8 @@ def run(
     policies. Exit 0 on success, 2 on invalid usage (an existing --out without
     --force, policies of another spec, an unknown --format), 130 when interrupted.
     """
-    from ..control.export import FORMATS, check_output, controller_table, write_table
+    from ..control.export import FORMATS, controller_table, write_table
+    from ..store.atomic import check_writable_file
 
     fmt = format_.strip().lower()
     if fmt not in FORMATS:
@@ -38,7 +39,7 @@ def run(
     if not policies.is_dir():
         raise typer.BadParameter(f"{policies} is not a directory; write policies with `cfabs synthesize {spec} "
                                  f"--out {policies}`", param_hint="--policies")
-    check_output(out, force=force)  # an existing --out without --force: exit 2 before any work
+    check_writable_file(out, force=force)  # an existing --out without --force: exit 2 before any work
     doc = controller_table(spec, policies, clip=not no_clip)
     write_table(doc, out, "c" if fmt == "c" else "json", force=force)
     render(doc, out, fmt)

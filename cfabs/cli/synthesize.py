@@ -13,7 +13,7 @@ from ..dp.objectives import REACH_KINDS
 from ..dp.streamed import DEFAULT_CACHE_BYTES
 from ..report.members import describe_members
 from ..spec import load_spec
-from ..store.atomic import check_writable
+from ..store.atomic import check_writable, check_writable_file
 from .outcome import Outcome
 from .parse import parse_size
 from .render import StderrProgress, fit_table, fmt_box, fmt_num, print_json, stdout_console
@@ -104,12 +104,7 @@ def run(
                                  param_hint="--mdps")
     check_writable(out, force=force)  # an existing --out without --force: exit 2, as in certify and abstract
     if viability is not None:
-        if viability_out.is_dir():
-            raise typer.BadParameter(f"{viability_out} is a directory; give a file, e.g. viability.json",
-                                     param_hint="--viability-out")
-        if viability_out.exists() and not force:
-            raise typer.BadParameter(f"{viability_out} exists; pass --force to replace it, or choose another path",
-                                     param_hint="--viability-out")
+        check_writable_file(viability_out, "--viability-out", force=force)
     cache = parse_size(max_memory) if max_memory is not None else DEFAULT_CACHE_BYTES
     s = load_spec(spec)
     t0 = time.perf_counter()

@@ -12,7 +12,6 @@ docs/controller.md describes the loop, the clipping and a pure-Python reader of 
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import math
@@ -22,9 +21,9 @@ from typing import Any, Literal
 import numpy as np
 import scipy.sparse as sp
 
-from ..errors import OutputExistsError, UsageError
+from ..errors import UsageError
 from ..spec import Spec, load_spec
-from ..store.atomic import write_file_atomic
+from ..store.atomic import check_writable_file, write_file_atomic
 from ..store.policies import PolicySet, read_policies
 from .controller import Controller
 from .results import SynthesisResult
@@ -449,20 +448,6 @@ static int cfabs_step(cfabs_controller *c, const double *x, double *u) {
 """
 
 
-def check_output(out: str | Path, *, force: bool = False) -> None:
-    """Refuse an existing ``out`` without ``force`` (before any work).
-
-    Raises
-    ------
-    OutputExistsError
-        ``out`` exists and ``force`` is false (exit 2, as for every command that writes an output).
-    """
-    out = Path(out)
-    if (out.exists() or out.is_symlink()) and not force:
-        raise OutputExistsError(f"--out {out} exists; pass --force to replace it, or choose another path", out,
-                                errno.EEXIST)
-
-
 def write_table(doc: dict[str, Any], out: str | Path, format: Literal["json", "c"] = "json", *,
                 force: bool = False) -> Path:
     """Write the table of :func:`controller_table` as JSON or as a C header, atomically; returns ``out``.
@@ -476,7 +461,7 @@ def write_table(doc: dict[str, Any], out: str | Path, format: Literal["json", "c
     """
     if format not in FORMATS:
         raise UsageError(f"format: expected one of {', '.join(FORMATS)}, found {format!r}")
-    check_output(out, force=force)
+    check_writable_file(out, force=force)
     text = json.dumps(doc, indent=1, allow_nan=False) + "\n" if format == "json" else c_header(doc)
     return write_file_atomic(out, text)
 
@@ -513,5 +498,5 @@ def export_controller(spec: Spec | str | Path, policies: SynthesisResult | Polic
     """
     if format not in FORMATS:
         raise UsageError(f"format: expected one of {', '.join(FORMATS)}, found {format!r}")
-    check_output(out, force=force)
+    check_writable_file(out, force=force)
     return write_table(controller_table(spec, policies, clip=clip), out, format, force=force)

@@ -224,6 +224,29 @@ def check_writable(out: str | Path, option: str = "--out", *, force: bool | None
         raise UsageError(f"{option} {out} is an existing file, not a directory; choose another path")
     if force is False and out.exists():
         raise _exists(None, f"{option} {out} exists; pass --force to replace it, or choose another path", out)
+    _probe_parent(out, option)
+
+
+def check_writable_file(out: str | Path, option: str = "--out", *, force: bool) -> None:
+    """:func:`check_writable` for a file output (a table, a header, a JSON set): refuse a directory, a dangling
+    symlink, a parent that cannot be written and, without ``force``, an existing ``out`` — before any work.
+
+    Raises
+    ------
+    UsageError
+        With one line naming ``option`` (exit 2); :class:`~cfabs.errors.OutputExistsError` for an existing ``out``.
+    """
+    out = Path(out)
+    _dangling(out, option)
+    if out.is_dir():
+        raise UsageError(f"{option} {out} is a directory; name the file to write")
+    if not force and (out.exists() or out.is_symlink()):
+        raise _exists(None, f"{option} {out} exists; pass --force to replace it, or choose another path", out)
+    _probe_parent(out, option)
+
+
+def _probe_parent(out: Path, option: str) -> None:
+    """Refuse an ``out`` whose nearest existing ancestor is not a directory or cannot be written in (probed)."""
     anc = out.parent
     while not anc.exists() and anc != anc.parent:
         anc = anc.parent
