@@ -29,7 +29,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import subprocess
 import sys
@@ -37,6 +36,8 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from bench_check import machine  # the machine line every bench prints
 
 ROOT = Path(__file__).resolve().parents[1]
 CFABS = str(Path(sys.executable).with_name("cfabs"))
@@ -86,16 +87,6 @@ CASES: dict[str, dict[str, Any]] = {
                   ["--reach", "[[5,8],[5,8]]", "--avoid", "[[-1.5,1.5],[-1.5,1.5]]", "--horizon", "inf"])],
     },
 }
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores"
 
 
 def _load() -> str:
@@ -226,7 +217,7 @@ def main() -> None:
     finally:
         if a.keep is None:
             shutil.rmtree(work, ignore_errors=True)
-    doc = {"machine": _machine(), "total_s": round(time.perf_counter() - t0, 1), "results": results}
+    doc = {"machine": machine(), "total_s": round(time.perf_counter() - t0, 1), "results": results}
     a.json_out.write_text(json.dumps(doc, indent=1) + "\n")
     print(f"machine: {doc['machine']}; total {doc['total_s']} s; load (1, 5, 15 min) before each case in the table\n")
     print(table(results))

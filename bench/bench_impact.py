@@ -29,13 +29,14 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
+
+from bench_check import machine  # the machine line every bench prints
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,16 +66,6 @@ IMPACT_RUNS = {
     "robot-1681": "ex_2Drobot-RA-U (1681 states, 441 inputs, no disturbance; reach-avoid, 10 steps, sorted)",
     "bas-4d": "ex_4DBAS-S as shipped (1225 states, 4 inputs; 10-step safety, GLPK)",
 }
-
-
-def _machine() -> str:
-    cpu = platform.processor() or platform.machine()
-    try:
-        with open("/proc/cpuinfo") as f:
-            cpu = next((ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")), cpu)
-    except OSError:
-        pass
-    return f"{cpu}, {os.cpu_count()} cores"
 
 
 def run_case(name: str, fmt: str, workers: int, repeat: int, out_dir: Path, synth: bool) -> dict[str, Any]:
@@ -173,7 +164,7 @@ def main() -> None:
     if a.one:
         print(json.dumps(run_case(a.one[0], a.one[1], a.workers, a.repeat, a.out_dir, a.synthesize)), flush=True)
         return
-    print(json.dumps({"machine": _machine(), "load": " ".join(f"{x:.2f}" for x in os.getloadavg())}))
+    print(json.dumps({"machine": machine(), "load": " ".join(f"{x:.2f}" for x in os.getloadavg())}))
     for name in a.cases.split(","):
         for fmt in a.formats.split(","):
             if fmt not in CASES[name].get("formats", [fmt]):
