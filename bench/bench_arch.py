@@ -30,14 +30,13 @@ import argparse
 import json
 import os
 import shutil
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 from typing import Any
 
-from bench_check import machine  # the machine line every bench prints
+from bench_check import machine, measured_run
 
 ROOT = Path(__file__).resolve().parents[1]
 CFABS = str(Path(sys.executable).with_name("cfabs"))
@@ -94,18 +93,10 @@ def _load() -> str:
 
 
 def run_timed(args: list[str], cwd: Path) -> dict[str, Any]:
-    """Run one command: exit code, wall and CPU seconds and peak RSS (MiB) of the process (os.wait4), output."""
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:
-        p = subprocess.Popen(args, cwd=cwd, stdout=fo, stderr=fe, text=True)
-        _, status, ru = os.wait4(p.pid, 0)
-        p.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        fo.seek(0)
-        fe.seek(0)
-        out, err = fo.read(), fe.read()
-    return {"rc": p.returncode, "wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
-            "rss_mib": round(ru.ru_maxrss / 1024, 1), "stdout": out, "stderr": err[-2000:]}
+    """:func:`bench_check.measured_run` with the stderr tail kept for the results file."""
+    r = measured_run(args, cwd)
+    r["stderr"] = r["stderr"][-2000:]
+    return r
 
 
 def _json(res: dict[str, Any]) -> dict[str, Any]:

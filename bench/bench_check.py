@@ -11,13 +11,17 @@ no run compiles sources (``PYTHONDONTWRITEBYTECODE`` would otherwise make every 
 
 from __future__ import annotations
 
+import os
 import platform
 import resource
 import statistics
 import subprocess
 import sys
+import tempfile
+import threading
 import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -34,6 +38,29 @@ def machine() -> str:
         model = platform.processor() or "unknown CPU"
     cores = subprocess.run(["nproc"], capture_output=True, text=True).stdout.strip() or "?"
     return f"{model}, {cores} cores, Python {platform.python_version()}"
+
+
+def measured_run(args: list[str], cwd: Path | None = None, timeout: float | None = None, *,
+                 merged: bool = False) -> dict[str, Any]:
+    """Run a command to its end (killed after ``timeout`` s): exit code, wall and CPU seconds and peak RSS (MiB) of
+    the process itself (``os.wait4``), its stdout and stderr (``merged``: stderr into stdout, in the order written).
+    Shared by the benches that time whole processes."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as fo, tempfile.TemporaryFile("w+") as fe:
+        p = subprocess.Popen(args, cwd=cwd, stdout=fo, stderr=subprocess.STDOUT if merged else fe, text=True)
+        timer = threading.Timer(timeout, p.kill) if timeout else None
+        if timer:
+            timer.start()
+        _, status, ru = os.wait4(p.pid, 0)
+        if timer:
+            timer.cancel()
+        p.returncode = os.waitstatus_to_exitcode(status)
+        wall = time.perf_counter() - t0
+        fo.seek(0)
+        fe.seek(0)
+        out, err = fo.read(), fe.read()
+    return {"rc": p.returncode, "wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
+            "rss_mib": round(ru.ru_maxrss / 1024, 1), "stdout": out, "stderr": err}
 
 
 def main(repeats: int = 5) -> None:

@@ -36,7 +36,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from bench_check import machine  # the machine line every bench prints
+from bench_check import machine, measured_run
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -104,38 +104,15 @@ def run_case(name: str, fmt: str, workers: int, repeat: int, out_dir: Path, synt
             "abstract_s": round(best_abs, 3), "synthesize_s": round(best_syn, 3) if synth else None, "repeat": repeat}
 
 
-def _wait4_run(args: list[str], cwd: Path | None = None, timeout: float | None = None) -> dict[str, Any]:
-    """Run a command to its end (killed after ``timeout`` s): exit code, wall and CPU seconds and peak RSS (MiB)
-    from os.wait4, its output."""
-    import subprocess
-    import threading
-
-    t0 = time.perf_counter()
-    with tempfile.TemporaryFile("w+") as fo:
-        p = subprocess.Popen(args, cwd=cwd, stdout=fo, stderr=subprocess.STDOUT, text=True)
-        timer = threading.Timer(timeout, p.kill) if timeout else None
-        if timer:
-            timer.start()
-        _, status, ru = os.wait4(p.pid, 0)
-        if timer:
-            timer.cancel()
-        p.returncode = os.waitstatus_to_exitcode(status)
-        wall = time.perf_counter() - t0
-        fo.seek(0)
-        out = fo.read()
-    return {"rc": p.returncode, "wall_s": round(wall, 3), "cpu_s": round(ru.ru_utime + ru.ru_stime, 3),
-            "rss_mib": round(ru.ru_maxrss / 1024, 1), "output": out[-4000:]}
-
-
 def run_impact(name: str, bindir: Path, out_dir: Path, timeout: float | None) -> dict[str, Any]:
     """One IMPaCT example binary, run in a fresh directory (it writes its HDF5 files there)."""
     exe = (bindir / name).resolve()
     d = Path(tempfile.mkdtemp(dir=out_dir, prefix=f"bench-impact-native-{name}-"))
     try:
-        r = _wait4_run([str(exe)], cwd=d, timeout=timeout)
+        r = measured_run([str(exe)], cwd=d, timeout=timeout, merged=True)
     finally:
         shutil.rmtree(d, ignore_errors=True)
-    lines = r["output"].splitlines()
+    lines = r["stdout"].splitlines()
     phases = [f"{lines[i - 3].strip()[:60]} ... {ln.strip()}" for i, ln in enumerate(lines)
               if ln.startswith("Execution time") and i >= 3]
     return {"tool": "IMPaCT", "case": name, "example": IMPACT_RUNS[name], "rc": r["rc"],
@@ -174,11 +151,11 @@ def main() -> None:
                 continue
             args = [sys.executable, __file__, "--one", name, fmt, "--workers", str(a.workers), "--repeat",
                     str(a.repeat), "--out-dir", str(a.out_dir)] + (["--synthesize"] if a.synthesize else [])
-            r = _wait4_run(args)
+            r = measured_run(args)
             try:
-                res = json.loads(r["output"].strip().splitlines()[-1])
+                res = json.loads(r["stdout"].strip().splitlines()[-1])
             except (json.JSONDecodeError, IndexError):
-                res = {"case": name, "format": fmt, "error": r["output"][-1500:]}
+                res = {"case": name, "format": fmt, "error": (r["stdout"] + r["stderr"])[-1500:]}
             res.update({"process_wall_s": r["wall_s"], "process_cpu_s": r["cpu_s"], "process_rss_mib": r["rss_mib"],
                         "load": " ".join(f"{x:.2f}" for x in os.getloadavg())})
             print(json.dumps(res), flush=True)
