@@ -97,3 +97,28 @@ coupling:
   G: [[-1, 1],
       [1, 1]]
 """
+
+# two lattice axes (diagonal noise in 2-D) with a coupled 1-D neighbour
+PLANAR = """
+version: 1
+name: planar
+M: 1
+horizon: 3
+epsilon: 1.0
+initial_state: [0.1, -0.1, 0.0]
+subsystems:
+  - name: p
+    A: [[0.6, 0.1], [-0.2, 0.5]]
+    D: [[0.3], [0.1]]
+    R: [[0.4, 0.0], [0.0, 0.25]]
+    sets: {state: [[-1.0, 1.0], [-0.5, 0.5]]}
+    grid: {state: [0.25, 0.125], internal: 0.5}
+  - name: q
+    A: 0.3
+    D: [[0.2, 0.1]]
+    R: 0.3
+    sets: {state: [[-1.0, 1.0]]}
+    grid: {state: 0.2, internal: 0.5}
+coupling:
+  G: [[0, 0, 1], [1, 0, 0], [0, 1, 0]]
+"""

@@ -12,6 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.integrate import quad
 from scipy.stats import multivariate_normal, norm
+from spec_texts import PLANAR
 from spec_texts import STORE_M2 as LINEAR
 from typer.testing import CliRunner
 
@@ -54,29 +55,6 @@ coupling:
   G: [[0, 1], [1, 0]]
 """
 
-PLANAR = """
-version: 1
-name: planar
-M: 1
-horizon: 3
-epsilon: 1.0
-initial_state: [0.1, -0.1, 0.0]
-subsystems:
-  - name: p
-    A: [[0.6, 0.1], [-0.2, 0.5]]
-    D: [[0.3], [0.1]]
-    R: [[0.4, 0.0], [0.0, 0.25]]
-    sets: {state: [[-1.0, 1.0], [-0.5, 0.5]]}
-    grid: {state: [0.25, 0.125], internal: 0.5}
-  - name: q
-    A: 0.3
-    D: [[0.2, 0.1]]
-    R: 0.3
-    sets: {state: [[-1.0, 1.0]]}
-    grid: {state: 0.2, internal: 0.5}
-coupling:
-  G: [[0, 0, 1], [1, 0, 0], [0, 1, 0]]
-"""
 
 
 def _lifted(text: str):

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from spec_texts import RING3, STORE_M2
+from spec_texts import PLANAR, RING3, STORE_M2
 
 from cfabs.spec import parse_spec
 from cfabs.store import load_abstraction, write_abstraction
@@ -21,30 +21,6 @@ from cfabs.store import load_abstraction, write_abstraction
 DOC = Path(__file__).resolve().parents[1] / "docs" / "store.md"
 ATOL = 1e-12
 
-# two lattice axes (diagonal noise in 2-D), with a coupled 1-D neighbour (tests/test_abstract.py's PLANAR)
-PLANAR = """
-version: 1
-name: planar
-M: 1
-horizon: 3
-epsilon: 1.0
-initial_state: [0.1, -0.1, 0.0]
-subsystems:
-  - name: p
-    A: [[0.6, 0.1], [-0.2, 0.5]]
-    D: [[0.3], [0.1]]
-    R: [[0.4, 0.0], [0.0, 0.25]]
-    sets: {state: [[-1.0, 1.0], [-0.5, 0.5]]}
-    grid: {state: [0.25, 0.125], internal: 0.5}
-  - name: q
-    A: 0.3
-    D: [[0.2, 0.1]]
-    R: 0.3
-    sets: {state: [[-1.0, 1.0]]}
-    grid: {state: 0.2, internal: 0.5}
-coupling:
-  G: [[0, 0, 1], [1, 0, 0], [0, 1, 0]]
-"""
 
 
 def _blocks() -> list[str]:
