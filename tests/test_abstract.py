@@ -56,7 +56,6 @@ coupling:
 """
 
 
-
 def _lifted(text: str):
     return cfabs.lift(parse_spec(text))
 
