@@ -122,3 +122,24 @@ subsystems:
 coupling:
   G: [[0, 0, 1], [1, 0, 0], [0, 1, 0]]
 """
+
+# one subsystem with an interface gain K (write it for @K@; controller tests, no guarantee needed)
+GAIN = """
+version: 1
+name: gain
+M: 1
+horizon: 3
+epsilon: 0.1
+initial_state: 0.05
+subsystems:
+  - name: g
+    A: 0.5
+    B: 1.0
+    D: 0.0
+    R: 0.2
+    sets: {state: [[-1.0, 1.0]], input: [[-0.4, 0.4]], internal: [[-1.0, 1.0]]}
+    grid: {state: 0.1, input: 0.2, internal: 0.5}
+    certificate: {Mtilde: 1, K: @K@, kappa_hat: 0.5, pi: 1.0, X11: 1.0, X12: 0.0, X22: 0.0}
+coupling:
+  G: [[0.0]]
+"""

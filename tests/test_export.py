@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 from conftest import REPO
 from helpers_cli import invoke
-from spec_texts import STORE_M2
+from spec_texts import GAIN, STORE_M2
 
 import cfabs
 from cfabs.control.controller import Controller
@@ -28,26 +28,6 @@ from cfabs.control.export import c_header, controller_table, export_controller
 from cfabs.control.synthesize import synthesize
 from cfabs.errors import OutputExistsError, UsageError
 from cfabs.store import build_abstraction
-
-GAIN = """
-version: 1
-name: gain
-M: 1
-horizon: 3
-epsilon: 0.1
-initial_state: 0.05
-subsystems:
-  - name: g
-    A: 0.5
-    B: 1.0
-    D: 0.0
-    R: 0.2
-    sets: {state: [[-1.0, 1.0]], input: [[-0.4, 0.4]], internal: [[-1.0, 1.0]]}
-    grid: {state: 0.1, input: 0.2, internal: 0.5}
-    certificate: {Mtilde: 1, K: @K@, kappa_hat: 0.5, pi: 1.0, X11: 1.0, X12: 0.0, X22: 0.0}
-coupling:
-  G: [[0.0]]
-"""
 
 #: a 2-D subsystem with K (1 x 2) and a constant, a nonlinear one with a large K (clipping acts), one without
 #: input; coupled through a G that is not a permutation

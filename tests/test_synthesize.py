@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy.stats import norm
 from spec_texts import COUPLED_M2 as LINEAR
+from spec_texts import GAIN
 from spec_texts import ONE_MEMORYLESS as ONE
 from spec_texts import RING3 as RING
 from typer.testing import CliRunner
@@ -29,27 +30,6 @@ from cfabs.store import build_abstraction, load_abstraction, write_abstraction
 from cfabs.store.policies import read_policies
 
 REPO = Path(__file__).resolve().parents[1]
-
-# one subsystem with an interface gain K (controller tests; no guarantee needed)
-GAIN = """
-version: 1
-name: gain
-M: 1
-horizon: 3
-epsilon: 0.1
-initial_state: 0.05
-subsystems:
-  - name: g
-    A: 0.5
-    B: 1.0
-    D: 0.0
-    R: 0.2
-    sets: {state: [[-1.0, 1.0]], input: [[-0.4, 0.4]], internal: [[-1.0, 1.0]]}
-    grid: {state: 0.1, input: 0.2, internal: 0.5}
-    certificate: {Mtilde: 1, K: -0.3, kappa_hat: 0.5, pi: 1.0, X11: 1.0, X12: 0.0, X22: 0.0}
-coupling:
-  G: [[0.0]]
-"""
 
 
 def _in_memory(spec):
@@ -300,7 +280,7 @@ def test_empty_shrunk_box_is_refused():
 
 
 def test_controller_interface_and_coupled_abstract_state():
-    spec = parse_spec(GAIN)
+    spec = parse_spec(GAIN.replace("@K@", "-0.3"))
     r = synthesize(spec, _in_memory(spec), "[-0.8, 0.8]", epsilon=0.0, guarantee=False)
     g = r.groups[0]
     ctrl = Controller(spec, r)
