@@ -9,7 +9,6 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from ..dp.objectives import REACH_KINDS
 from ..dp.streamed import DEFAULT_CACHE_BYTES
 from ..report.members import describe_members
 from ..spec import load_spec
@@ -162,9 +161,10 @@ def lowering_notes(r: SynthesisResult) -> list[str]:
             parts.append(f"{fmt_num(corr, 3)} is the MDPs' row-error correction T·(n_x+1)·e ({steps}, n_x+1 = "
                          f"{g.shape[3]}), subtracted from every value")
         if raw >= 1.0:
-            in_target = r.objective.kind in REACH_KINDS and float(g.value[-1, s.initial_cell]) == 1.0  # V_T = 1_R
-            parts.append("the programme's value there is exactly 1" + (
-                " (the initial cell is in the target)" if in_target and r.objective.kind == "reach-avoid" else ""))
+            # reach-avoid's V_T = 1_R: a start cell already in the target has reached it at j = 0
+            in_target = r.objective.kind == "reach-avoid" and float(g.value[-1, s.initial_cell]) == 1.0
+            parts.append("the programme's value there is exactly 1" + (" (the initial cell is in the target)"
+                                                                        if in_target else ""))
         else:
             extra = ""
             if r.infinite is not None:
