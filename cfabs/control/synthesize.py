@@ -31,7 +31,15 @@ from ..spec import Spec, load_spec
 from ..store import subsystem_key
 from ..store.fit import open_mdps
 from ..store.policies import PolicySet
-from .results import Guarantee, PolicyGroup, SubsystemResult, SynthesisResult, _error_correction, _safe_name
+from .results import (
+    Guarantee,
+    PolicyGroup,
+    SubsystemResult,
+    SynthesisResult,
+    _error_correction,
+    _safe_name,
+    network_rule_value,
+)
 
 ADVERSARIES = ("safe", "full")
 ProgressFn = Callable[[int, int], None]
@@ -169,10 +177,10 @@ def _network_value(lifted: LiftedNetwork, subs: Mapping[str, SubsystemResult], o
                    notes: list[str]) -> tuple[float, str, float, bool]:
     """(network value, rule, union value, noises independent): product when independent, else the union bound."""
     vals = np.array([r.initial_value for r in subs.values()])
-    union = float(max(0.0, 1.0 - np.sum(1.0 - vals)))
+    union = network_rule_value(vals, "union bound")
     indep = noise_independent(lifted)
     if indep and obj.kind not in REACH_KINDS:
-        return float(np.prod(vals)), "product", union, indep
+        return network_rule_value(vals, "product"), "product", union, indep
     if obj.kind not in REACH_KINDS:
         notes.append("the aggregated noises of different subsystems are correlated (M > 1 mixes them), so the "
                      "network value is the union bound 1 − Σ(1 − V_i), not the product")
