@@ -259,3 +259,35 @@ def test_v0_near_one_prints_its_lowering(runner, tmp_path):
     assert f"1 − {delta}" in text
     assert f"V₀ of s = 1 − {delta}: {corr:.3g} is the MDPs' row-error correction" in text
     assert "the initial cell is in the target" in text
+
+
+def test_the_terminal_guarantee_against_an_independent_simulation(tmp_path):
+    """The concrete statement (derivations §17, terminal reach-avoid) checked on the real plant x⁺ = u + 0.3ς,
+    simulated here with numpy only (not cfabs's simulator), under the deployed cfabs.Controller: the frequency of
+    "x(T) ∈ [-0.2, 0.2], x(k) ∈ (-0.9, 0.9) \\ [0.5, 1] for k < T" must not fall below the printed guarantee
+    (4 binomial standard deviations)."""
+    from cfabs.certification.search import certify
+    from cfabs.store.write import write_abstraction
+
+    cert = certify(parse_spec(ONE))
+    assert cert.status == "certified" and cert.check is not None
+    spec = cert.check.spec
+    write_abstraction(spec, tmp_path / "m", workers=1)
+    res = synthesize(spec, tmp_path / "m", "[-0.9, 0.9]", objective="terminal-reach-avoid", reach="[-0.2, 0.2]",
+                     avoid=["[0.5, 1.0]"])
+    g = res.guarantee
+    assert g is not None and g.objective == "terminal-reach-avoid" and 0.05 < g.lower < 1
+    res.write(tmp_path / "p")
+    ctrl = cfabs.Controller(spec, tmp_path / "p")
+    rng = np.random.default_rng(7)
+    runs, hits = 2000, 0
+    for _ in range(runs):
+        x = np.array(spec.initial_state, dtype=float)
+        ctrl.reset(x)
+        ok = True
+        for _k in range(spec.horizon):
+            ok &= bool(-0.9 < x[0] < 0.9 and not 0.5 <= x[0] <= 1.0)
+            x = np.asarray(ctrl(x), dtype=float).reshape(1) + SIGMA * rng.standard_normal(1)
+        hits += ok and bool(-0.2 <= x[0] <= 0.2)
+    freq = hits / runs
+    assert freq >= g.lower - 4 * np.sqrt(g.lower * (1 - g.lower) / runs), (freq, g.lower)
